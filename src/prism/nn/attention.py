@@ -70,18 +70,29 @@ class TokenMeta:
 
 def attention_mask(q: TokenMeta, k: TokenMeta, memory_steps: int, window_steps: int | None = None) -> Tensor:
     """Boolean mask (B, 1, Lq, Lk): True where query i may attend key j."""
+    # every comparison broadcasts (Lq, 1) against (1, Lk) straight into a bool (Lq, Lk):
+    # no (Lq, Lk) integer temporaries, which matter at 10^4-10^5 tokens
     dq = q.order[..., :, None]
     dk = k.order[..., None, :]
     causal = dk <= dq
-    age = q.step[..., :, None] - k.step[..., None, :]
-    in_memory = age < memory_steps
+    qs, ks = q.step[..., :, None], k.step[..., None, :]
+    in_memory = ks > qs - memory_steps
     if window_steps is not None:
-        in_memory = in_memory & ((age < window_steps) | k.is_global[..., None, :])
+        in_memory &= (ks > qs - window_steps) | k.is_global[..., None, :]
     visible = causal & ((in_memory & ~k.is_pad[..., None, :]) | k.is_prefix[..., None, :])
-    visible = visible | (dq == dk)  # a padded query still sees itself: no empty softmax rows
+    visible |= dq == dk  # a padded query still sees itself: no empty softmax rows
     if visible.dim() == 2:
         visible = visible[None]
     return visible[:, None]
+
+
+def cached_key_visibility(k: TokenMeta, step: int, memory_steps: int, window_steps: int | None = None) -> Tensor:
+    """(B, Lk) bool: which cached keys a query at ``step`` may attend (cached keys are all earlier)."""
+    age = step - k.step
+    vis = age < memory_steps
+    if window_steps is not None:
+        vis &= (age < window_steps) | k.is_global
+    return (vis & ~k.is_pad) | k.is_prefix
 
 
 # --------------------------------------------------------------------------------------------

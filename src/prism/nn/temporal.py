@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from .attention import KVCache, TokenMeta, attention_mask, rope_angles
+from .attention import KVCache, TokenMeta, attention_mask, cached_key_visibility, rope_angles
 from .blocks import Block
 
 
@@ -101,9 +101,13 @@ class CausalStack(nn.Module):
             meta = pmeta.cat(meta)
             pos = torch.cat([torch.zeros(b, lp, dtype=torch.long, device=dev), pos], dim=1)
         state.next_order = o + lp + c
+        # new tokens among themselves: the full rule; cached keys: one visibility per key, since
+        # every new query sits at step t (and the cache was trimmed to what step t can see)
+        mask = attention_mask(meta, meta, self.memory_steps, self.window_steps)
         cached = state.caches[0].meta
-        kmeta = meta if cached is None else cached.cat(meta)
-        mask = attention_mask(meta, kmeta, self.memory_steps, self.window_steps)
+        if cached is not None:
+            vis = cached_key_visibility(cached, t, self.memory_steps, self.window_steps)
+            mask = torch.cat([vis[:, None, None, :].expand(-1, 1, mask.shape[2], -1), mask], dim=-1)
         rope = rope_angles(pos, self.d_head, self.rope_base)
         for blk, cache in zip(self.blocks, state.caches):
             new = blk(new, rope=rope, mask=mask, cache=cache, meta=meta)
