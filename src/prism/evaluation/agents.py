@@ -1,0 +1,76 @@
+"""What acts in a closed-loop rollout: a trained policy (streaming), or the task's scripted expert.
+
+Both go through the same runner, so a rollout of the expert checks the evaluator itself.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from ..nn.attention import Attention
+
+
+def mean_gate(policy: torch.nn.Module) -> torch.Tensor | None:
+    """(B,) mean post-attention gate value over every gated attention layer's last call."""
+    vals = [m.last_gate.float().mean(-1) for m in policy.modules() if isinstance(m, Attention) and m.last_gate is not None]
+    if not vals:
+        return None
+    return torch.stack(vals).mean(0)
+
+
+class PolicyAgent:
+    """Streams a policy: one ``select_action`` every ``memory_stride`` control steps.
+
+    ``adapter`` turns a list of env observations into the policy's per-step inputs
+    (``observation.state``, ``observation.features.<cam>`` or images, ``task``), exactly as the
+    training data was built. The first action of each executed chunk is fed back as
+    ``obs["action"]`` at the next call (the action executed at the previous memory step).
+    """
+
+    kind = "policy"
+
+    def __init__(self, policy, adapter: Callable[[Sequence[dict]], dict], memory_stride: int = 1,
+                 device: str | torch.device = "cpu"):
+        self.policy = policy.eval().to(device)
+        self.adapter = adapter
+        self.stride = memory_stride
+        self.device = torch.device(device)
+        if memory_stride > policy.config.chunk_size:
+            raise ValueError(f"memory_stride ({memory_stride}) exceeds the policy's chunk_size "
+                             f"({policy.config.chunk_size}): a chunk must cover the steps between calls")
+        self._prev: torch.Tensor | None = None
+        self.gate_trace: list[np.ndarray] = []
+
+    def reset(self, num_envs: int) -> None:
+        self.policy.reset(num_envs)
+        self._prev = None
+        self.gate_trace = []
+
+    @torch.no_grad()
+    def act(self, obs: Sequence[dict], infos: Sequence[dict]) -> np.ndarray:
+        """(num_envs, memory_stride, action_dim) actions to execute before the next call."""
+        inputs = {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in self.adapter(obs).items()}
+        if self._prev is not None:
+            inputs["action"] = self._prev
+        chunk = self.policy.select_action(inputs)
+        gate = mean_gate(self.policy)
+        if gate is not None:
+            self.gate_trace.append(gate.cpu().numpy())
+        self._prev = chunk[:, 0]
+        return chunk[:, : self.stride].cpu().numpy()
+
+
+class ExpertAgent:
+    """The task's scripted expert, run inside each env worker (it may read privileged state)."""
+
+    kind = "expert"
+
+    def __init__(self, noise: float = 0.0, memoryless: bool = False):
+        self.expert_kwargs: dict[str, Any] = {"noise": noise, "memoryless": memoryless}
+        self.gate_trace: list[np.ndarray] = []
+
+    def reset(self, num_envs: int) -> None:
+        pass

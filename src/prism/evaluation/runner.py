@@ -1,0 +1,226 @@
+"""Closed-loop rollouts: trials in waves of parallel env workers, crashes retried, seeds stated.
+
+Evaluation seeds are disjoint from collection seeds by construction: trial i of seed s runs
+the env with seed ``EVAL_SEED_BASE + 10_000 * s + i`` (collection uses seeds below 10^6).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from .agents import ExpertAgent, PolicyAgent
+from .workers import EnvCrash, EnvSpec, EnvWorker
+
+EVAL_SEED_BASE = 1_000_000
+
+
+@dataclass
+class RolloutConfig:
+    task: str
+    variant: str = "lite"
+    trials: int = 10
+    seeds: tuple[int, ...] = (0,)
+    num_envs: int = 2
+    max_steps: int | None = None
+    video_trials: int = 2
+    retries: int = 2
+    camera_size: int = 128
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.seeds = tuple(int(s) for s in self.seeds)
+        for name in ("trials", "num_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.seeds:
+            raise ValueError("seeds must name at least one evaluation seed")
+        if self.retries < 0:
+            raise ValueError(f"retries must be >= 0, got {self.retries}")
+
+    @property
+    def env_id(self) -> str:
+        return f"remembench/{self.task}-{self.variant}-v0"
+
+    def trial_seeds(self) -> list[int]:
+        return [EVAL_SEED_BASE + 10_000 * s + i for s in self.seeds for i in range(self.trials)]
+
+
+@dataclass
+class TrialResult:
+    seed: int
+    success: bool
+    steps: int
+    attempts: int = 1
+    error: str | None = None
+
+
+@dataclass
+class RolloutResult:
+    task: str
+    variant: str
+    agent: str
+    trials: list[TrialResult]
+    videos: list[list[np.ndarray]] = field(default_factory=list, repr=False)
+    gate_trace: list[float] = field(default_factory=list)
+
+    @property
+    def completed(self) -> list[TrialResult]:
+        return [t for t in self.trials if t.error is None]
+
+    @property
+    def success_rate(self) -> float:
+        done = self.completed
+        return sum(t.success for t in done) / len(done) if done else float("nan")
+
+    def to_dict(self) -> dict:
+        done = self.completed
+        return {"task": self.task, "variant": self.variant, "agent": self.agent, "success": self.success_rate,
+                "successes": sum(t.success for t in done), "trials": len(done),
+                "failed_trials": len(self.trials) - len(done),
+                "seeds": [t.seed for t in self.trials], "per_trial": [asdict(t) for t in self.trials],
+                "gate_trace": self.gate_trace}
+
+
+def _frame(obs: dict) -> np.ndarray | None:
+    imgs = [v for k, v in sorted(obs.items()) if k.endswith("_image") and isinstance(v, np.ndarray)]
+    return np.concatenate(imgs, axis=1) if imgs else None
+
+
+class _Pool:
+    def __init__(self, spec: EnvSpec, size: int):
+        self.spec = spec
+        self.workers: list[EnvWorker | None] = [None] * size
+
+    def get(self, i: int) -> EnvWorker:
+        w = self.workers[i]
+        if w is None or not w.alive:
+            if w is not None:
+                w.close()
+            w = self.workers[i] = EnvWorker(self.spec)
+        return w
+
+    def current(self, i: int) -> EnvWorker:
+        """The worker of slot i mid-episode: never silently replaced by a fresh, un-reset env."""
+        w = self.workers[i]
+        if w is None:
+            raise EnvCrash(f"env worker {i} for {self.spec.env_id} is gone")
+        return w
+
+    def drop(self, i: int) -> None:
+        if self.workers[i] is not None:
+            self.workers[i].close()
+            self.workers[i] = None
+
+    def close(self) -> None:
+        for i in range(len(self.workers)):
+            self.drop(i)
+
+
+def run_rollouts(agent: PolicyAgent | ExpertAgent, cfg: RolloutConfig, progress: bool = True,
+                 pool: _Pool | None = None) -> RolloutResult:
+    """Run ``cfg.trials x len(cfg.seeds)`` closed-loop trials; returns per-trial outcomes."""
+    kwargs = {"camera_size": cfg.camera_size, **cfg.env_kwargs}
+    spec = EnvSpec(cfg.env_id, kwargs, expert=getattr(agent, "expert_kwargs", None))
+    own_pool = pool is None
+    pool = pool or _Pool(spec, cfg.num_envs)
+    queue = [(seed, 1) for seed in cfg.trial_seeds()]
+    results: dict[int, TrialResult] = {}
+    videos: list[list[np.ndarray]] = []
+    gate_trace: list[float] = []
+    bar = tqdm(total=len(queue), desc=f"eval {cfg.task}-{cfg.variant}", disable=not progress, leave=False)
+    try:
+        while queue:
+            wave, queue = queue[: cfg.num_envs], queue[cfg.num_envs:]
+            outcome = _run_wave(agent, pool, wave, cfg, record_video=len(videos) < cfg.video_trials)
+            for (seed, attempt), (res, frames) in zip(wave, outcome["trials"]):
+                if res.error is not None and attempt <= cfg.retries:
+                    queue.append((seed, attempt + 1))  # retried in a later wave, same seed
+                    continue
+                res.attempts = attempt
+                results[seed] = res
+                bar.update(1)
+                if frames and len(videos) < cfg.video_trials:
+                    videos.append(frames)
+            if not gate_trace and outcome["gate_trace"]:
+                gate_trace = outcome["gate_trace"]
+    finally:
+        bar.close()
+        if own_pool:
+            pool.close()
+    ordered = [results[s] for s in cfg.trial_seeds()]
+    return RolloutResult(cfg.task, cfg.variant, agent.kind, ordered, videos, gate_trace)
+
+
+def _run_wave(agent, pool: _Pool, wave: list[tuple[int, int]], cfg: RolloutConfig, record_video: bool) -> dict:
+    n = len(wave)
+    obs: list[dict | None] = [None] * n
+    infos: list[dict | None] = [None] * n
+    active = [True] * n
+    success = [False] * n
+    steps = [0] * n
+    errors: list[str | None] = [None] * n
+    frames: list[list[np.ndarray]] = [[] for _ in range(n)]
+    horizon = cfg.max_steps
+
+    def fail(i: int, e: Exception) -> None:
+        errors[i], active[i] = str(e), False
+        pool.drop(i)
+
+    for i, (seed, _) in enumerate(wave):
+        try:
+            pool.get(i).send("reset", seed)
+        except EnvCrash as e:
+            fail(i, e)
+    for i in range(n):
+        if active[i]:
+            try:
+                obs[i], infos[i] = pool.current(i).recv()
+            except EnvCrash as e:
+                fail(i, e)
+    if record_video:
+        for i in range(n):
+            if active[i] and (f := _frame(obs[i])) is not None:
+                frames[i].append(f)
+    agent.reset(n)
+    gate_trace: list[float] = []
+    while any(active):
+        if isinstance(agent, PolicyAgent):
+            # rows of finished envs keep their last observation; their actions are ignored
+            placeholder = next(o for o in obs if o is not None)
+            actions = agent.act([o if o is not None else placeholder for o in obs],
+                                [x if x is not None else {} for x in infos])
+            if agent.gate_trace:
+                g = agent.gate_trace[-1]
+                gate_trace.append(float(np.mean([g[i] for i in range(n) if active[i]])))
+            plan = [[("step", actions[i, j]) for j in range(actions.shape[1])] for i in range(n)]
+        else:
+            plan = [[("expert_step", None)] for _ in range(n)]
+        for j in range(max(len(p) for p in plan)):
+            live = [i for i in range(n) if active[i] and j < len(plan[i])]
+            for i in live:
+                try:
+                    pool.current(i).send(*plan[i][j])
+                except EnvCrash as e:
+                    fail(i, e)
+            for i in live:
+                if not active[i]:
+                    continue
+                try:
+                    o, _, term, trunc, info = pool.current(i).recv()
+                except EnvCrash as e:
+                    fail(i, e)
+                    continue
+                obs[i], infos[i] = o, info
+                steps[i] += 1
+                success[i] |= bool(info.get("success", False))
+                if record_video and (f := _frame(o)) is not None:
+                    frames[i].append(f)
+                if term or trunc or success[i] or (horizon is not None and steps[i] >= horizon):
+                    active[i] = False
+    trials = [(TrialResult(seed, success[i] and errors[i] is None, steps[i], error=errors[i]), frames[i])
+              for i, (seed, _) in enumerate(wave)]
+    return {"trials": trials, "gate_trace": gate_trace if isinstance(agent, PolicyAgent) else []}

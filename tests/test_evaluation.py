@@ -1,0 +1,113 @@
+"""The closed-loop evaluator: seeds, waves of subprocess envs, crash retry, streaming agents."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from prism.evaluation.agents import PolicyAgent
+from prism.evaluation.runner import EVAL_SEED_BASE, RolloutConfig, run_rollouts
+from prism.evaluation.report import category_table, markdown_table
+
+
+class CueMemoryPolicy(torch.nn.Module):
+    """A hand-written streaming 'policy' that remembers the first step's cue (or not)."""
+
+    def __init__(self, remember: bool):
+        super().__init__()
+        self.remember = remember
+        self.config = SimpleNamespace(chunk_size=4)
+
+    def reset(self, batch_size=1):
+        self.cue = None
+
+    def select_action(self, obs):
+        s = obs["observation.state"]
+        if self.cue is None or not self.remember:
+            self.cue = s[:, 0].clone()
+        cue = torch.where(self.cue == 0, torch.ones_like(self.cue), self.cue)
+        return torch.stack([cue, torch.zeros_like(cue), torch.zeros_like(cue)], -1)[:, None].expand(-1, 4, -1)
+
+
+def adapter(obs_list):
+    return {"observation.state": torch.as_tensor(np.stack([o["robot0_proprio"] for o in obs_list]))}
+
+
+def cfg(**kw):
+    base = dict(task="FakeCue", trials=6, seeds=(0,), num_envs=3, camera_size=8, video_trials=1,
+                env_kwargs={}, retries=1)
+    base.update(kw)
+    c = RolloutConfig(**base)
+    return c
+
+
+@pytest.fixture(autouse=True)
+def _fake_module(monkeypatch):
+    import prism.evaluation.runner as runner
+
+    orig = runner.EnvSpec
+
+    def spec(env_id, kwargs, expert=None):
+        return orig(env_id, kwargs, modules=("_fake_env",), expert=expert)
+
+    monkeypatch.setattr(runner, "EnvSpec", spec)
+
+
+def test_memory_policy_succeeds_and_memoryless_is_at_chance():
+    mem = run_rollouts(PolicyAgent(CueMemoryPolicy(True), adapter, memory_stride=1), cfg(trials=8), progress=False)
+    assert mem.success_rate == 1.0
+    assert [t.seed for t in mem.trials] == [EVAL_SEED_BASE + i for i in range(8)]
+    nomem = run_rollouts(PolicyAgent(CueMemoryPolicy(False), adapter, memory_stride=1), cfg(trials=8), progress=False)
+    # the memoryless policy guesses +1 at the decision step: succeeds exactly when the cue was +1
+    assert 0.0 < nomem.success_rate < 1.0
+    assert len(mem.videos) == 1 and mem.videos[0][0].shape == (8, 8, 3)
+
+
+def test_chunks_execute_memory_stride_actions_per_call():
+    calls = []
+
+    class Counting(CueMemoryPolicy):
+        def select_action(self, obs):
+            calls.append(1)
+            return super().select_action(obs)
+
+    res = run_rollouts(PolicyAgent(Counting(True), adapter, memory_stride=2), cfg(trials=3), progress=False)
+    assert res.success_rate == 1.0
+    assert len(calls) == 2  # one wave of 3 envs, 4 control steps, a call every 2 steps
+
+
+def test_crashed_env_is_reported_and_retried(tmp_path):
+    marker = tmp_path / "crashed"
+    c = cfg(trials=3, env_kwargs={"crash_seed": EVAL_SEED_BASE + 1, "crash_marker": str(marker)})
+    res = run_rollouts(PolicyAgent(CueMemoryPolicy(True), adapter), c, progress=False)
+    assert marker.exists()
+    by_seed = {t.seed: t for t in res.trials}
+    assert by_seed[EVAL_SEED_BASE + 1].attempts == 2 and by_seed[EVAL_SEED_BASE + 1].error is None
+    assert res.success_rate == 1.0 and len(res.completed) == 3
+
+
+def test_crash_beyond_retries_is_reported_not_hidden(tmp_path):
+    marker = tmp_path / "crashed"
+    c = cfg(trials=2, retries=0, env_kwargs={"crash_seed": EVAL_SEED_BASE, "crash_marker": str(marker)})
+    res = run_rollouts(PolicyAgent(CueMemoryPolicy(True), adapter), c, progress=False)
+    d = res.to_dict()
+    assert d["failed_trials"] == 1 and d["trials"] == 1
+    assert "died" in res.trials[0].error or "gone" in res.trials[0].error
+
+
+def test_tables_report_trial_counts():
+    res = run_rollouts(PolicyAgent(CueMemoryPolicy(True), adapter), cfg(trials=2, num_envs=2), progress=False)
+    cats = category_table([res], {"FakeCue": "spatial"})
+    assert cats["spatial"] == {"successes": 2, "trials": 2, "tasks": ["FakeCue"], "success": 1.0}
+    md = markdown_table([{"policy": "p", **res.to_dict()}], cats)
+    assert "| p | FakeCue | 1.00 (2/2) | 2 |" in md
+
+
+def test_invalid_rollout_config():
+    with pytest.raises(ValueError, match="trials"):
+        RolloutConfig(task="X", trials=0)
+    with pytest.raises(ValueError, match="seeds"):
+        RolloutConfig(task="X", seeds=())
