@@ -1,0 +1,582 @@
+"""Behavior-cloning training of any registered policy from a config file.
+
+    prism train configs/tiny_cpu.yaml train.lr=1e-3 model.memory_steps=32
+    torchrun --nproc_per_node=2 -m prism.train configs/tiny_cpu.yaml      # DDP (gloo on CPU, nccl on CUDA)
+
+AdamW with linear warm-up and cosine decay, gradient clipping, the paper's augmentations
+(proprio noise; brightness/contrast on pixels only), optional EMA, bf16 autocast + TF32 on
+CUDA. The run folder ``<output_dir>/<name>/`` holds ``config.yaml`` (the resolved config),
+``checkpoints/step_<N>/`` + ``checkpoints/last``, ``tensorboard/``, ``metrics.jsonl`` and the
+final ``policy/`` that ``prism.load_policy`` opens (EMA weights when EMA is on).
+
+Running the same command again resumes from ``checkpoints/last``: the data order is a
+function of (seed, epoch), and the checkpoint carries the optimiser, the sampler position and
+every RNG state, so a killed run finishes with the same weights as an uninterrupted one
+(bit-exact on CPU with one thread and ``data.num_workers=0``).
+
+Python: ``prism.train.train(RunConfig.load("configs/quickstart.yaml")) -> Path`` (the policy folder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import importlib
+import json
+import math
+import os
+import random
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import DataLoader
+
+from .config import ConfigError
+from .run_config import LAYOUT_FIELDS, RunConfig
+from .training import checkpoint as ckpt
+from .training.augment import augment_batch
+from .training.distributed import (DistInfo, all_gather_objects, all_reduce_sum, barrier, init_distributed,
+                                   resolve_device, shutdown)
+from .training.ema import EMA
+from .training.optim import build_adamw, lr_factor, set_lr
+from .training.sampler import EpochBatches, ResumableBatchSampler
+
+# Fields that may change between a run and its resumption without changing the result.
+RESUMABLE_CHANGES = ("output_dir", "data.num_workers", "train.log_every", "train.checkpoint_every",
+                     "train.keep_checkpoints", "train.tensorboard", "train.progress", "train.device",
+                     "train.threads")
+# What the dataset must say about the observation layout (HistoryDataset.policy_overrides()).
+DATA_LAYOUT_KEYS = ("state_dim", "action_dim", "cameras", "tokens_per_camera", "feature_dim")
+
+
+# ---------------------------------------------------------------------- data --------------
+def build_dataset(cfg: RunConfig, memory_steps: int, chunk_size: int, text_dim: int):
+    """Call ``data.dataset`` ('module:callable') with the data section's arguments."""
+    module_name, _, attr = cfg.data.dataset.partition(":")
+    try:
+        factory = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as e:
+        raise ConfigError(f"data.dataset {cfg.data.dataset!r} cannot be imported ({e}); give 'module:callable'") from e
+    if not cfg.data.path:
+        raise ConfigError("data.path is empty: set it to the demonstration file (e.g. data.path=data/demos.hdf5)")
+    if cfg.data.dataset.startswith("prism.") and not Path(cfg.data.path).exists():
+        raise FileNotFoundError(f"data.path {cfg.data.path!r} does not exist")
+    return factory(cfg.data.path, **cfg.data.dataset_kwargs(memory_steps, chunk_size, text_dim))
+
+
+def observation_adapter_settings(dataset) -> dict | None:
+    """JSON settings of the dataset's observation adapter (saved next to the policy for the evaluator)."""
+    adapter = getattr(dataset, "observation_adapter", None)
+    if callable(adapter):
+        adapter = adapter()
+    if adapter is None:
+        return None
+    if isinstance(adapter, Mapping):
+        return dict(adapter)
+    for method in ("to_dict", "to_json_dict", "settings"):
+        fn = getattr(adapter, method, None)
+        if callable(fn):
+            return dict(fn())
+    if callable(getattr(adapter, "to_json", None)):
+        return json.loads(adapter.to_json())
+    if dataclasses.is_dataclass(adapter):
+        return dataclasses.asdict(adapter)
+    raise TypeError(f"cannot serialise the observation adapter {type(adapter).__name__}: give it to_dict()")
+
+
+def _batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, Tensor) else v) for k, v in batch.items()}
+
+
+def supervised_timesteps(batch: Mapping[str, Any]) -> int:
+    """Steps of the batch whose chunk is supervised (not start padding)."""
+    pad = batch.get("observation.state_is_pad")
+    if isinstance(pad, Tensor):
+        return int((~pad.bool()).sum())
+    state = batch["observation.state"]
+    return int(state.shape[0] * state.shape[1])
+
+
+# ---------------------------------------------------------------------- policy config -----
+def resolve_window(cfg: RunConfig) -> tuple[int, int, int, int]:
+    """(policy memory budget n, window length T, chunk size H, text_dim) before the data is read."""
+    from .policies.registry import policy_spec
+
+    spec = policy_spec(cfg.model.policy)
+    defaults = {f.name: f.default for f in dataclasses.fields(spec.config_class)}
+    ov = cfg.model.overrides
+
+    def pick(name: str, data_value: int | None) -> int:
+        if name in ov:
+            if data_value is not None and name != "memory_steps" and data_value != ov[name]:
+                raise ConfigError(f"model.{name}={ov[name]} and data.{name}={data_value} disagree; set one of them")
+            return ov[name]
+        if name in spec.defaults:
+            return spec.defaults[name]
+        return data_value if data_value is not None else defaults[name]
+
+    memory = pick("memory_steps", cfg.data.memory_steps)
+    window = cfg.data.memory_steps or memory
+    return memory, window, pick("chunk_size", cfg.data.chunk_size), pick("text_dim", cfg.data.text_dim)
+
+
+def data_layout(dataset, chunk_size: int) -> dict[str, Any]:
+    if not callable(getattr(dataset, "policy_overrides", None)):
+        raise TypeError(f"{type(dataset).__name__} has no policy_overrides(): a training dataset must say its "
+                        f"observation layout ({', '.join(DATA_LAYOUT_KEYS)})")
+    given = dict(dataset.policy_overrides())
+    missing = [k for k in ("state_dim", "action_dim") if k not in given]
+    if missing:
+        raise TypeError(f"{type(dataset).__name__}.policy_overrides() lacks {missing}")
+    if "chunk_size" in given and given["chunk_size"] != chunk_size:
+        raise ConfigError(f"the dataset yields chunks of {given['chunk_size']} actions, the policy predicts "
+                          f"{chunk_size}; set data.chunk_size and model.chunk_size alike")
+    layout = {k: given[k] for k in DATA_LAYOUT_KEYS if k in given}
+    if "cameras" in layout:
+        layout["cameras"] = tuple(layout["cameras"])
+    return layout
+
+
+def layout_mismatch(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+    out = []
+    for key in LAYOUT_FIELDS:
+        a, b = saved.get(key), current.get(key)
+        if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)):
+            a, b = list(a or []), list(b or [])
+        if key in saved and a != b:
+            out.append(f"{key}: checkpoint {a!r}, this run {b!r}")
+    return out
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping) and k != "model":
+            out.update(_flatten(v, key + "."))
+        elif isinstance(v, Mapping):
+            out.update({f"{key}.{kk}": vv for kk, vv in v.items()})
+        else:
+            out[key] = v
+    return out
+
+
+def config_changes(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+    """Dotted keys whose values differ (ignoring the ones that do not change the result)."""
+    a, b = _flatten(saved), _flatten(current)
+    return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b))
+            if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES]
+
+
+# ---------------------------------------------------------------------- trainer -----------
+class Trainer:
+    """Builds everything a run needs (no files written until :meth:`fit`)."""
+
+    def __init__(self, cfg: RunConfig, dataset=None, dist_info: DistInfo | None = None):
+        self.cfg = cfg
+        tc = cfg.train
+        if tc.threads is not None:
+            torch.set_num_threads(tc.threads)
+        self.device = resolve_device(tc.device, int(os.environ.get("LOCAL_RANK", "0")))
+        self.dist = dist_info if dist_info is not None else init_distributed(self.device)
+        if self.device.type == "cuda":
+            torch.backends.cuda.matmul.allow_tf32 = True
+            torch.backends.cudnn.allow_tf32 = True
+
+        from .policies.registry import make_policy
+
+        self.memory_steps, self.window, chunk, text_dim = resolve_window(cfg)
+        self.dataset = dataset if dataset is not None else build_dataset(cfg, self.window, chunk, text_dim)
+        layout = data_layout(self.dataset, chunk)
+        clash = [f"model.{k}={cfg.model.overrides[k]!r} but the dataset gives {v!r}"
+                 for k, v in layout.items() if k in cfg.model.overrides
+                 and _norm(cfg.model.overrides[k]) != _norm(v)]
+        if clash:
+            raise ConfigError("the model's observation layout disagrees with the data: " + "; ".join(clash)
+                              + " (remove these model fields; they are read from the dataset)")
+        self.policy_kwargs = {**layout, "memory_steps": self.memory_steps, "chunk_size": chunk, "text_dim": text_dim}
+        self.adapter = observation_adapter_settings(self.dataset)
+
+        torch.manual_seed(cfg.seed)  # identical initial weights on every rank
+        self.policy = make_policy(cfg.model.policy, **{**self.policy_kwargs, **cfg.model.overrides})
+        stats = getattr(self.dataset, "stats", None)
+        if stats:
+            self.policy.set_normalization(stats)
+        if tc.init_from:
+            self._init_from(Path(tc.init_from))
+        self._freeze(tc.freeze)
+        self.policy.to(self.device)
+        self.model = self.policy
+        if self.dist.enabled:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model = DDP(self.policy, device_ids=ids, find_unused_parameters=tc.ddp_find_unused_parameters)
+
+        self.optimizer = build_adamw(self.policy, tc.lr, tc.weight_decay, tc.betas, tc.eps,
+                                     fused=self.device.type == "cuda")
+        self.ema = EMA(self.policy, tc.ema_decay) if tc.ema_decay else None
+        self.sampler = ResumableBatchSampler(len(self.dataset), tc.batch_size, cfg.seed, self.dist.rank,
+                                             self.dist.world_size, tc.grad_accum)
+        self.steps_per_epoch = self.sampler.batches_per_epoch
+        self.total_steps = tc.max_steps or tc.epochs * self.steps_per_epoch
+        self.warmup_steps = tc.warmup_steps if tc.warmup_steps is not None else \
+            int(round(tc.warmup_epochs * self.steps_per_epoch))
+        self.state = ckpt.TrainerState(world_size=self.dist.world_size)
+        # training randomness (dropout, augmentation) differs per rank, is seeded, and is checkpointed
+        torch.manual_seed(cfg.seed * 7919 + 1 + self.dist.rank)
+        np.random.seed((cfg.seed * 7919 + 1 + self.dist.rank) % 2**32)
+        random.seed(cfg.seed * 7919 + 1 + self.dist.rank)
+        self.augment_gen = torch.Generator().manual_seed(cfg.seed * 7919 + 2 + self.dist.rank)
+        self.autocast = (torch.autocast(self.device.type, dtype=torch.bfloat16) if tc.precision == "bf16"
+                         else contextlib.nullcontext())
+
+    # ------------------------------------------------------------------ set-up helpers -----
+    def _init_from(self, path: Path) -> None:
+        from .policies.registry import load_policy
+
+        source = load_policy(path)
+        problems = layout_mismatch(source.config.to_dict(), self.policy.config.to_dict())
+        if problems:
+            raise ckpt.CheckpointError(f"train.init_from {path} was trained for another observation layout: "
+                                       + "; ".join(problems))
+        if type(source) is not type(self.policy):
+            raise ckpt.CheckpointError(f"train.init_from {path} holds a {source.name!r} policy, this run trains "
+                                       f"{self.cfg.model.policy!r}")
+        self.policy.load_state_dict(source.state_dict())
+
+    def _freeze(self, prefixes: Iterable[str]) -> None:
+        names = [n for n, _ in self.policy.named_parameters()]
+        for prefix in prefixes:
+            hit = [n for n in names if n == prefix or n.startswith(prefix + ".")]
+            if not hit:
+                tops = sorted({n.split(".")[0] for n in names})
+                raise ConfigError(f"train.freeze: {prefix!r} matches no parameter; top-level modules: {tops}")
+            for n, p in self.policy.named_parameters():
+                if n in hit:
+                    p.requires_grad_(False)
+
+    # ------------------------------------------------------------------ one step -----------
+    def compute_gradients(self, micro_batches: list[Mapping[str, Any]]) -> tuple[dict[str, float], int]:
+        """Forward/backward over this rank's micro-batches of one optimizer step; DDP averages
+        gradients over ranks on the last one. Returns (mean metrics, supervised timesteps)."""
+        self.model.train()
+        self.optimizer.zero_grad(set_to_none=True)
+        sums: dict[str, float] = {}
+        steps = 0
+        n = len(micro_batches)
+        for i, micro in enumerate(micro_batches):
+            batch = augment_batch(_batch_to(micro, self.device), self.cfg.train.augment, self.augment_gen)
+            steps += supervised_timesteps(batch)
+            sync = i == n - 1 or not self.dist.enabled
+            ctx = contextlib.nullcontext() if sync else self.model.no_sync()
+            with ctx:
+                with self.autocast:
+                    loss, metrics = self.model(batch)
+                (loss / n).backward()
+            for k, v in metrics.items():
+                sums[k] = sums.get(k, 0.0) + float(v) / n
+        return sums, steps
+
+    def optimizer_step(self, step: int) -> tuple[float, float]:
+        """Clip, set the scheduled lr, step, update the EMA. Returns (grad norm, lr)."""
+        tc = self.cfg.train
+        params = [p for p in self.policy.parameters() if p.requires_grad]
+        if tc.grad_clip is not None:
+            norm = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
+        else:
+            norm = float(torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params if p.grad is not None])))
+        lr = tc.lr * lr_factor(step, self.total_steps, self.warmup_steps, tc.min_lr_ratio)
+        set_lr(self.optimizer, lr)
+        self.optimizer.step()
+        if self.ema is not None:
+            self.ema.update(self.policy)
+        return norm, lr
+
+    def train_step(self, micro_batches: list[Mapping[str, Any]], step: int) -> tuple[dict[str, float], int]:
+        metrics, steps = self.compute_gradients(micro_batches)
+        if not all(math.isfinite(v) for v in metrics.values()):
+            raise FloatingPointError(f"non-finite training metrics at step {step}: {metrics}; lower train.lr "
+                                     "or check the data for NaN/inf")
+        metrics["grad_norm"], metrics["lr"] = self.optimizer_step(step)
+        return metrics, steps
+
+    # ------------------------------------------------------------------ data ---------------
+    def _loader(self, epoch: int, start: int) -> DataLoader:
+        # A dedicated generator: DataLoader would otherwise draw its base seed from the global
+        # RNG, which a resumed run would consume at a different point.
+        gen = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + epoch * 1009 + start * 7 + self.dist.rank)
+        nw = self.cfg.data.num_workers
+        return DataLoader(self.dataset, batch_sampler=EpochBatches(self.sampler, epoch, start), num_workers=nw,
+                          pin_memory=self.device.type == "cuda", generator=gen,
+                          persistent_workers=False, prefetch_factor=2 if nw > 0 else None)
+
+    # ------------------------------------------------------------------ checkpoints --------
+    def save(self, folder: Path) -> None:
+        rng = all_gather_objects(self.dist, ckpt.capture_rng(self.augment_gen))
+        if self.dist.is_main:
+            ckpt.save_checkpoint(folder, self.policy, self.optimizer, self.state, rng, self.ema, self.adapter,
+                                 keep=self.cfg.train.keep_checkpoints)
+        barrier(self.dist)
+
+    def check_compatible(self, path: Path) -> None:
+        """Raise CheckpointError if the checkpoint's policy does not fit this run's data and policy."""
+        cfg_file = path / "policy" / "config.json"
+        if not cfg_file.is_file():
+            raise ckpt.CheckpointError(f"checkpoint {path} has no policy/config.json; it is incomplete")
+        try:
+            saved = json.loads(cfg_file.read_text())
+        except json.JSONDecodeError as e:
+            raise ckpt.CheckpointError(f"{cfg_file} is not valid JSON ({e})") from e
+        problems = layout_mismatch(saved.get("config", {}), self.policy.config.to_dict())
+        if problems:
+            raise ckpt.CheckpointError(f"checkpoint {path} was trained for another observation layout: "
+                                       + "; ".join(problems) + "; train a new run (another name) for this data")
+        if saved.get("policy") != self.policy.name:
+            raise ckpt.CheckpointError(f"checkpoint {path} holds policy {saved.get('policy')!r}, this run trains "
+                                       f"{self.policy.name!r}")
+        adapter_file = path / "policy" / "observation_adapter.json"
+        if self.adapter is not None and adapter_file.is_file():
+            old = json.loads(adapter_file.read_text())
+            if old != json.loads(json.dumps(self.adapter)):
+                raise ckpt.CheckpointError(f"checkpoint {path} was trained with observation adapter {old}, "
+                                           f"the dataset now gives {self.adapter}")
+
+    def load(self, path: Path) -> None:
+        self.check_compatible(path)
+        meta, tensors = ckpt.read_checkpoint(path)
+        self.policy.load_weights(path / "policy" / "model.safetensors")
+        ckpt.restore_optimizer(self.optimizer, meta, tensors)
+        if self.ema is not None:
+            self.ema.load_state_dict(tensors, meta.get("ema_updates", 0))
+        self.state = ckpt.TrainerState(step=meta["step"], epoch=meta["epoch"], batch_in_epoch=meta["batch_in_epoch"],
+                                       world_size=self.dist.world_size, extra=meta.get("extra", {}))
+        rng = ckpt.rank_rng(meta, tensors, self.dist.rank)
+        if rng is not None and meta["world_size"] == self.dist.world_size:
+            ckpt.restore_rng(rng, self.augment_gen)
+        else:  # another world size: reproducible, though not the same stream as the original run
+            torch.manual_seed(self.cfg.seed * 7919 + 1 + self.dist.rank + 104729 * self.state.step)
+            self.augment_gen.manual_seed(self.cfg.seed * 7919 + 2 + self.dist.rank + 104729 * self.state.step)
+
+    # ------------------------------------------------------------------ the loop -----------
+    def fit(self, resume: bool = True, overwrite: bool = False) -> Path:
+        """Train to the end (resuming from the run folder's last checkpoint); returns ``policy/``."""
+        cfg, tc = self.cfg, self.cfg.train
+        run_dir = cfg.run_dir
+        ck_dir = run_dir / "checkpoints"
+        if overwrite and self.dist.is_main and run_dir.exists():
+            shutil.rmtree(run_dir)
+        barrier(self.dist)
+        last = ckpt.latest_checkpoint(ck_dir)
+        if last is not None and not resume:
+            raise ckpt.CheckpointError(f"{run_dir} already holds checkpoints; resume it, pick another name, "
+                                       "or pass --overwrite to start over")
+        if last is not None:
+            self.check_compatible(last)  # the clearest error first: data for another layout
+            saved_cfg = run_dir / "config.yaml"
+            if saved_cfg.is_file():
+                import yaml
+
+                changes = config_changes(yaml.safe_load(saved_cfg.read_text()) or {}, cfg.to_dict())
+                if changes:
+                    raise ConfigError(f"{run_dir} was started with another config; resuming would mix two runs. "
+                                      f"Changed: {'; '.join(changes)}. Use another name or --overwrite")
+            self.load(last)
+        if self.dist.is_main:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            (run_dir / "config.yaml").write_text(cfg.to_yaml())
+            self._write_run_info(run_dir)
+        barrier(self.dist)
+        log = _RunLog(run_dir, self.state.step, enabled=self.dist.is_main, tensorboard=tc.tensorboard)
+        bar = None
+        if self.dist.is_main and tc.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=self.total_steps, initial=self.state.step, desc=cfg.name, dynamic_ncols=True,
+                       disable=None)
+        start_step, t0 = self.state.step, time.perf_counter()
+        window_sums: dict[str, float] = {}
+        window_n, window_steps, window_t = 0, 0, time.perf_counter()
+        total_timesteps, last_metrics = 0, {}
+        try:
+            while self.state.step < self.total_steps:
+                it = iter(self._loader(self.state.epoch, self.state.batch_in_epoch))
+                while self.state.step < self.total_steps and self.state.batch_in_epoch < self.steps_per_epoch:
+                    micro = [next(it) for _ in range(tc.grad_accum)]
+                    metrics, steps = self.train_step(micro, self.state.step)
+                    self.state.step += 1
+                    self.state.batch_in_epoch += 1
+                    if self.state.batch_in_epoch >= self.steps_per_epoch:
+                        self.state.epoch, self.state.batch_in_epoch = self.state.epoch + 1, 0
+                    for k, v in metrics.items():
+                        window_sums[k] = window_sums.get(k, 0.0) + v
+                    window_n += 1
+                    window_steps += steps
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(loss=f"{metrics['loss']:.4f}", lr=f"{metrics['lr']:.2e}", refresh=False)
+                    step = self.state.step
+                    if step % tc.log_every == 0 or step == self.total_steps:
+                        last_metrics, ts = self._reduce_window(window_sums, window_n, window_steps)
+                        total_timesteps += ts
+                        dt = time.perf_counter() - window_t
+                        last_metrics.update(epoch=self.state.epoch, timesteps_per_s=ts / max(dt, 1e-9))
+                        log.write(step, last_metrics)
+                        window_sums, window_n, window_steps, window_t = {}, 0, 0, time.perf_counter()
+                    if step % tc.checkpoint_every == 0 or step == self.total_steps:
+                        self.save(ck_dir)
+                    if self.state.batch_in_epoch == 0:
+                        break  # epoch done: a new loader for the next one
+        finally:
+            if bar is not None:
+                bar.close()
+            log.close()
+        seconds = time.perf_counter() - t0
+        policy_dir = run_dir / "policy"
+        if self.dist.is_main:
+            self._save_final(policy_dir)
+            done = self.state.step - start_step
+            loss = last_metrics.get("loss", float("nan"))
+            print(f"[prism train] {cfg.name}: {done} steps ({self.state.step}/{self.total_steps}) in {seconds:.1f} s, "
+                  f"final loss {loss:.4f}, {total_timesteps / max(seconds, 1e-9):.0f} supervised timesteps/s "
+                  f"-> {policy_dir}", flush=True)
+        barrier(self.dist)
+        return policy_dir
+
+    def _reduce_window(self, sums: dict[str, float], n: int, steps: int) -> tuple[dict[str, float], int]:
+        keys = sorted(sums)
+        values = all_reduce_sum(self.dist, [sums[k] / max(n, 1) for k in keys] + [float(steps)], self.device)
+        world = self.dist.world_size
+        out = {k: v / world for k, v in zip(keys, values[:-1])}
+        return out, int(values[-1])
+
+    def _save_final(self, policy_dir: Path) -> None:
+        tmp = policy_dir.with_name(policy_dir.name + ".tmp")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        if self.ema is not None:
+            raw = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+            self.ema.copy_to(self.policy)
+            self.policy.save_pretrained(tmp)
+            self.policy.load_state_dict(raw)
+        else:
+            self.policy.save_pretrained(tmp)
+        if self.adapter is not None:
+            (tmp / "observation_adapter.json").write_text(json.dumps(self.adapter, indent=2, sort_keys=True))
+        if policy_dir.exists():
+            shutil.rmtree(policy_dir)
+        tmp.rename(policy_dir)
+
+    def _write_run_info(self, run_dir: Path) -> None:
+        info = {"policy": self.cfg.model.policy, "policy_config": self.policy.config.to_dict(),
+                "parameters": self.policy.num_parameters(), "dataset_windows": len(self.dataset),
+                "steps_per_epoch": self.steps_per_epoch, "total_steps": self.total_steps,
+                "warmup_steps": self.warmup_steps, "window_steps": self.window, "world_size": self.dist.world_size,
+                "device": str(self.device), "torch": torch.__version__, "observation_adapter": self.adapter}
+        (run_dir / "run_info.json").write_text(json.dumps(info, indent=2, sort_keys=True, default=str))
+
+
+class _RunLog:
+    """metrics.jsonl (+ tensorboard) on the main rank. On resume, lines past the resumed step
+    (written after the checkpoint by the interrupted run) are dropped."""
+
+    def __init__(self, run_dir: Path, resume_step: int, enabled: bool, tensorboard: bool):
+        self.enabled, self.writer, self.file = enabled, None, None
+        if not enabled:
+            return
+        path = run_dir / "metrics.jsonl"
+        if path.exists():
+            kept = [ln for ln in path.read_text().splitlines() if ln.strip() and _line_step(ln) <= resume_step]
+            path.write_text("".join(ln + "\n" for ln in kept))
+        self.file = path.open("a")
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.writer = SummaryWriter(str(run_dir / "tensorboard"), purge_step=resume_step or None)
+            except ImportError:
+                print("[prism train] tensorboard is not installed; logging to metrics.jsonl only", file=sys.stderr)
+
+    def write(self, step: int, metrics: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        self.file.write(json.dumps({"step": step, **metrics}) + "\n")
+        self.file.flush()
+        if self.writer is not None:
+            for k, v in metrics.items():
+                self.writer.add_scalar(f"train/{k}", v, step)
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+        if self.writer is not None:
+            self.writer.close()
+
+
+def _line_step(line: str) -> int:
+    try:
+        return int(json.loads(line).get("step", 0))
+    except (json.JSONDecodeError, AttributeError, ValueError):
+        return 1 << 62
+
+
+def _norm(v: Any) -> Any:
+    return list(v) if isinstance(v, (list, tuple)) else v
+
+
+# ---------------------------------------------------------------------- public API --------
+def train(run_config: RunConfig, *, dataset=None, resume: bool = True, overwrite: bool = False) -> Path:
+    """Train (or resume) the run ``run_config`` describes; returns the final policy folder.
+
+    ``dataset``: an already-built dataset to use instead of ``data.dataset`` (same interface:
+    map-style items of policy-batch keys, ``.stats``, ``.policy_overrides()``)."""
+    trainer = Trainer(run_config, dataset=dataset)
+    try:
+        return trainer.fit(resume=resume, overwrite=overwrite)
+    finally:
+        shutdown(trainer.dist)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("config", help="run config YAML (see configs/)")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                        help="dotted overrides, e.g. train.lr=1e-3 model.memory_steps=32 name=my_run")
+    parser.add_argument("--overwrite", action="store_true", help="delete the run folder first and start over")
+    parser.add_argument("--no-resume", action="store_true",
+                        help="refuse to continue a run folder that holds checkpoints (default: resume it)")
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        cfg = RunConfig.load(args.config, args.overrides)
+    except (ConfigError, FileNotFoundError) as e:
+        print(f"prism train: {e}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        print(cfg.to_yaml(), end="")
+        return 0
+    try:
+        train(cfg, resume=not args.no_resume, overwrite=args.overwrite)
+    except (ConfigError, ckpt.CheckpointError, FileNotFoundError) as e:
+        print(f"prism train: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="prism train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,457 @@
+"""The trainer: configs, schedule, sampler, augmentations, checkpoints, resume after SIGKILL, DDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from safetensors.torch import load_file
+from torch.utils.data import Dataset
+
+import prism
+from prism.config import ConfigError
+from prism.run_config import RunConfig, apply_overrides
+from prism.train import Trainer, train
+from prism.training import checkpoint as ckpt
+from prism.training.augment import augment_batch
+from prism.training.optim import build_adamw, lr_factor
+from prism.training.sampler import ResumableBatchSampler
+from prism.run_config import AugmentConfig
+
+torch.set_num_threads(1)
+TESTS = Path(__file__).parent
+ROOT = TESTS.parent
+
+
+# ---------------------------------------------------------------------- synthetic data ----
+class SyntheticHistoryDataset(Dataset):
+    """Same item keys and attributes as prism.data.sampler.HistoryDataset, from a formula.
+
+    ``path`` is ``synthetic:<windows>[:<layout>]``; layout "b" has another state_dim. Actions
+    depend on state and features, so a policy can learn them. Some windows start padded.
+    ``PRISM_TEST_DATA_DELAY`` (seconds per item) slows reads so a subprocess can be killed mid-run.
+    """
+
+    def __init__(self, path, *, encoder_id=None, memory_steps, memory_stride=1, chunk_size=32, state_keys=None,
+                 cameras=None, text_dim=384, in_memory=False, window_stride=1):
+        parts = str(path).split(":")
+        self.n = int(parts[1]) if len(parts) > 1 else 32
+        layout = parts[2] if len(parts) > 2 else "a"
+        self.state_dim = 5 if layout == "a" else 7
+        self.action_dim, self.k, self.d = 3, 2, 8
+        self.cameras = tuple(cameras or ("cam0",))
+        self.t, self.h, self.text_dim = memory_steps, chunk_size, text_dim
+        self.delay = float(os.environ.get("PRISM_TEST_DATA_DELAY", "0"))
+        g = torch.Generator().manual_seed(1234)
+        self.w = torch.randn(self.state_dim + self.d, self.action_dim, generator=g) * 0.5
+        self.stats = {"observation.state": {"mean": [0.1] * self.state_dim, "std": [1.0] * self.state_dim},
+                      "action": {"mean": [0.0] * self.action_dim, "std": [0.8] * self.action_dim}}
+
+    def __len__(self):
+        return self.n
+
+    def policy_overrides(self):
+        return dict(state_dim=self.state_dim, action_dim=self.action_dim, cameras=self.cameras,
+                    tokens_per_camera=self.k, feature_dim=self.d, memory_steps=self.t, chunk_size=self.h)
+
+    def observation_adapter(self):
+        return {"state_keys": [f"s{i}" for i in range(self.state_dim)], "cameras": list(self.cameras)}
+
+    def __getitem__(self, i):
+        if self.delay:
+            time.sleep(self.delay)
+        g = torch.Generator().manual_seed(10_000 + int(i))
+        state = torch.randn(self.t, self.state_dim, generator=g)
+        item = {"observation.state": state, "task": torch.randn(self.text_dim, generator=g)}
+        feat = None
+        for cam in self.cameras:
+            feat = torch.randn(self.t, self.k, self.d, generator=g)
+            item[f"observation.features.{cam}"] = feat
+        x = torch.cat([state, feat.mean(1)], -1) @ self.w                       # (T, Da)
+        item["action"] = x[:, None, :] + 0.1 * torch.arange(self.h)[None, :, None]  # (T, H, Da)
+        pad = torch.zeros(self.t, dtype=torch.bool)
+        pad[: int(i) % 3 if self.t > 2 else 0] = True                           # start padding
+        item["observation.state_is_pad"] = pad
+        item["action_is_pad"] = pad[:, None].expand(self.t, self.h).clone()
+        return item
+
+
+class NoPadDataset(SyntheticHistoryDataset):
+    def __getitem__(self, i):
+        item = super().__getitem__(i)
+        item["observation.state_is_pad"][:] = False
+        item["action_is_pad"][:] = False
+        return item
+
+
+DATASET = "test_train:SyntheticHistoryDataset"
+
+
+def tiny_config(tmp_path: Path, **sections) -> RunConfig:
+    base = {
+        "name": "tiny", "output_dir": str(tmp_path / "runs"), "seed": 3,
+        "model": {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32,
+                  "memory_steps": 4, "text_dim": 16},
+        "data": {"path": "synthetic:32", "dataset": DATASET, "chunk_size": 4},
+        "train": {"max_steps": 12, "batch_size": 4, "lr": 3e-3, "warmup_steps": 2, "log_every": 4,
+                  "checkpoint_every": 4, "progress": False, "tensorboard": False, "device": "cpu",
+                  "augment": {"proprio_noise_std": 0.01}},
+    }
+    for section, values in sections.items():
+        if isinstance(values, dict):
+            base[section].update(values)
+        else:
+            base[section] = values
+    return RunConfig.from_dict(base)
+
+
+@pytest.fixture(autouse=True)
+def _tests_on_path(monkeypatch):
+    monkeypatch.syspath_prepend(str(TESTS))
+
+
+def _weights(policy_dir: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(Path(policy_dir) / "model.safetensors"))
+
+
+# ---------------------------------------------------------------------- configs -----------
+def test_repo_configs_load_and_paper_recipe_matches_the_brief():
+    for path in sorted((ROOT / "configs").glob("*.yaml")):
+        RunConfig.load(path)
+    paper = RunConfig.load(ROOT / "configs" / "paper.yaml")
+    t = paper.train
+    assert (t.lr, t.batch_size, t.weight_decay, t.warmup_epochs, t.epochs) == (5e-4, 256, 0.01, 2.0, 200)
+    assert t.augment.proprio_noise_std == 0.005
+    assert t.augment.brightness == (-0.1, 0.1) and t.augment.contrast == (0.8, 1.2)
+    assert len(paper.data.cameras) == 2 and paper.data.encoder_id  # frozen encoder, cached features
+
+
+def test_unknown_fields_are_rejected_by_dotted_name(tmp_path):
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text(yaml.safe_dump({"train": {"lrr": 1e-3}}))
+    with pytest.raises(ConfigError, match=r"train\.lrr.*did you mean 'lr'"):
+        RunConfig.load(cfg_file)
+    with pytest.raises(ConfigError, match=r"model\.d_modle"):
+        RunConfig.from_dict({"model": {"policy": "prism", "d_modle": 3}})
+    with pytest.raises(ConfigError, match=r"'trian'"):
+        RunConfig.from_dict({"trian": {}})
+    with pytest.raises(ConfigError, match=r"train\.augment\.noise"):
+        RunConfig.from_dict({"train": {"augment": {"noise": 1}}})
+    with pytest.raises(ConfigError, match="not a registered policy"):
+        RunConfig.from_dict({"model": {"policy": "prsim"}})
+
+
+def test_bad_values_name_the_field():
+    with pytest.raises(ConfigError, match=r"train\.batch_size"):
+        RunConfig.from_dict({"train": {"batch_size": 0}})
+    with pytest.raises(ConfigError, match=r"train\.lr must be a number"):
+        RunConfig.from_dict({"train": {"lr": "fast"}})
+    with pytest.raises(ConfigError, match=r"train\.precision"):
+        RunConfig.from_dict({"train": {"precision": "fp8"}})
+    with pytest.raises(ConfigError, match="n_heads"):
+        RunConfig.from_dict({"model": {"policy": "prism", "d_model": 30, "n_heads": 4}})
+    with pytest.raises(ConfigError, match="section.field=value"):
+        apply_overrides({}, ["train.lr"])
+
+
+def test_dotted_overrides_coerce_types_and_round_trip(tmp_path):
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text("train:\n  lr: 5e-4\n")  # YAML 1.1 reads 5e-4 as a string
+    cfg = RunConfig.load(cfg_file, ["train.lr=1e-3", "model.memory_steps=32", "train.augment.contrast=[0.8, 1.2]",
+                                    "name=other", "data.cameras=[a, b]"])
+    assert cfg.train.lr == 1e-3 and isinstance(cfg.train.lr, float)
+    assert cfg.model.overrides["memory_steps"] == 32 and cfg.name == "other"
+    assert cfg.train.augment.contrast == (0.8, 1.2) and cfg.data.cameras == ("a", "b")
+    saved = tmp_path / "saved.yaml"
+    saved.write_text(cfg.to_yaml())
+    assert RunConfig.load(saved).to_dict() == cfg.to_dict()
+
+
+# ---------------------------------------------------------------------- schedule ----------
+def test_warmup_then_cosine():
+    f = [lr_factor(s, 100, 10, 0.1) for s in range(100)]
+    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)
+    assert all(a < b for a, b in zip(f[:10], f[1:10]))           # linear warm-up
+    assert all(a >= b for a, b in zip(f[10:], f[11:]))           # then non-increasing
+    assert f[99] == pytest.approx(0.1) and f[55] == pytest.approx(0.55, abs=0.02)
+
+
+def test_weight_decay_only_on_matrices():
+    model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.LayerNorm(4))
+    opt = build_adamw(model, 1e-3, 0.1, (0.9, 0.95), 1e-8)
+    decay, no_decay = opt.param_groups
+    assert decay["weight_decay"] == 0.1 and [p.dim() for p in decay["params"]] == [2]
+    assert no_decay["weight_decay"] == 0.0 and all(p.dim() == 1 for p in no_decay["params"])
+
+
+# ---------------------------------------------------------------------- sampler -----------
+def test_sampler_is_a_resumable_function_of_seed_and_epoch():
+    s = ResumableBatchSampler(23, 4, seed=5)
+    assert s.batches_per_epoch == 5
+    e0 = list(s.iter_epoch(0))
+    assert len({i for b in e0 for i in b}) == 20 and all(len(b) == 4 for b in e0)
+    assert e0 == list(ResumableBatchSampler(23, 4, seed=5).iter_epoch(0))
+    assert e0 != list(s.iter_epoch(1)) and e0 != list(ResumableBatchSampler(23, 4, seed=6).iter_epoch(0))
+    assert list(s.iter_epoch(0, start=3)) == e0[3:]
+
+
+def test_sampler_shards_partition_the_global_batch():
+    full = ResumableBatchSampler(40, 8, seed=1)
+    shards = [list(ResumableBatchSampler(40, 8, seed=1, rank=r, world_size=2, grad_accum=2).iter_epoch(2))
+              for r in range(2)]
+    for i, batch in enumerate(full.iter_epoch(2)):
+        # step i: accumulation a on rank r is micro-batch a * world + r
+        parts = [shards[0][2 * i], shards[1][2 * i], shards[0][2 * i + 1], shards[1][2 * i + 1]]
+        assert sum(parts, []) == batch
+    with pytest.raises(ValueError, match="divisible"):
+        ResumableBatchSampler(40, 6, seed=1, world_size=4)
+    with pytest.raises(ValueError, match="fewer than train.batch_size"):
+        ResumableBatchSampler(3, 8, seed=1)
+
+
+# ---------------------------------------------------------------------- augmentation ------
+def test_augmentations_touch_state_and_pixels_not_features():
+    g = torch.Generator().manual_seed(0)
+    batch = {"observation.state": torch.zeros(64, 8, 5), "observation.features.cam0": torch.ones(64, 8, 2, 3),
+             "observation.images.cam1": torch.full((64, 8, 3, 6, 6), 128, dtype=torch.uint8),
+             "action": torch.zeros(64, 8, 2, 3)}
+    cfg = AugmentConfig(proprio_noise_std=0.005, brightness=(-0.1, 0.1), contrast=(0.8, 1.2))
+    out = augment_batch(batch, cfg, g)
+    assert torch.equal(out["observation.features.cam0"], batch["observation.features.cam0"])
+    assert torch.equal(out["action"], batch["action"])
+    assert out["observation.state"].std().item() == pytest.approx(0.005, rel=0.1)
+    img = out["observation.images.cam1"]
+    assert img.dtype == torch.float32 and 0 <= img.min() and img.max() <= 1
+    shift = img - 128 / 255                                     # uniform image: contrast does nothing
+    per_window = shift.flatten(1)
+    assert torch.allclose(per_window, per_window[:, :1].expand_as(per_window))  # one draw per window
+    assert shift.abs().max() <= 0.1 + 1e-6 and shift[:, 0, 0, 0, 0].std() > 0.02
+    assert torch.equal(batch["observation.state"], torch.zeros(64, 8, 5))         # input untouched
+
+
+# ---------------------------------------------------------------------- checkpoints -------
+def test_optimizer_and_rng_round_trip_through_safetensors(tmp_path):
+    torch.manual_seed(0)
+    model = torch.nn.Linear(4, 3)
+    opt = build_adamw(model, 1e-2, 0.01, (0.9, 0.95), 1e-8)
+    for _ in range(3):
+        model(torch.randn(2, 4)).square().sum().backward()
+        opt.step()
+    tensors, meta = ckpt._optimizer_to_flat(opt)
+    opt2 = build_adamw(torch.nn.Linear(4, 3), 1e-2, 0.01, (0.9, 0.95), 1e-8)
+    ckpt._optimizer_from_flat(opt2, tensors, json.loads(json.dumps(meta)))
+    for a, b in zip(opt.state_dict()["state"].values(), opt2.state_dict()["state"].values()):
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    gen = torch.Generator().manual_seed(9)
+    state = ckpt.capture_rng(gen)
+    expect = (torch.rand(3), np.random.rand(3), torch.rand(2, generator=gen))
+    ckpt.restore_rng(state, gen)
+    got = (torch.rand(3), np.random.rand(3), torch.rand(2, generator=gen))
+    assert torch.equal(expect[0], got[0]) and np.array_equal(expect[1], got[1]) and torch.equal(expect[2], got[2])
+
+
+# ---------------------------------------------------------------------- end to end --------
+def test_train_writes_the_run_folder_and_learns(tmp_path):
+    cfg = tiny_config(tmp_path, train={"max_steps": 80, "lr": 1e-2, "log_every": 10, "checkpoint_every": 20,
+                                       "keep_checkpoints": 2, "tensorboard": True})
+    policy_dir = train(cfg)
+    run = cfg.run_dir
+    assert policy_dir == run / "policy"
+    assert RunConfig.load(run / "config.yaml").to_dict() == cfg.to_dict()
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == list(range(10, 81, 10))
+    assert lines[-1]["loss"] < 0.75 * lines[0]["loss"]
+    assert all(x["timesteps_per_s"] > 0 for x in lines)
+    assert (run / "checkpoints" / "last").read_text().strip() == "step_80"
+    assert sorted(p.name for p in (run / "checkpoints").glob("step_*")) == ["step_60", "step_80"]
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    policy = prism.load_policy(policy_dir)
+    assert policy.config.memory_steps == 4 and policy.config.state_dim == 5 and policy.config.chunk_size == 4
+    assert json.loads((policy_dir / "observation_adapter.json").read_text())["cameras"] == ["cam0"]
+    assert torch.allclose(policy.normalizer.action_std, torch.full((3,), 0.8))  # dataset stats applied
+    # running the finished run again resumes at its end: nothing changes
+    before = _weights(policy_dir)
+    train(cfg)
+    after = _weights(policy_dir)
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_every_registered_architecture_goes_through_the_same_trainer(tmp_path):
+    for name in ("prism", "full", "prism-nomem", "lstm"):
+        if name not in prism.available_policies():
+            continue
+        model = {"policy": name, "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32, "text_dim": 16}
+        cfg = tiny_config(tmp_path, name=name, model=model,
+                          data={"memory_steps": 4}, train={"max_steps": 2, "checkpoint_every": 2})
+        policy = prism.load_policy(train(cfg))
+        assert policy.name == name
+
+
+def test_grad_accumulation_matches_one_big_batch(tmp_path):
+    cfg1 = tiny_config(tmp_path, train={"augment": {}})
+    cfg2 = tiny_config(tmp_path, train={"augment": {}, "grad_accum": 2})
+    data = NoPadDataset("synthetic:32", memory_steps=4, chunk_size=4, text_dim=16)
+    t1, t2 = Trainer(cfg1, dataset=data), Trainer(cfg2, dataset=data)
+    b1 = [torch.utils.data.default_collate([data[i] for i in t1.sampler.global_batch(0, 0)])]
+    idx = t2.sampler.global_batch(0, 0)
+    b2 = [torch.utils.data.default_collate([data[i] for i in idx[:2]]),
+          torch.utils.data.default_collate([data[i] for i in idx[2:]])]
+    t1.compute_gradients(b1)
+    t2.compute_gradients(b2)
+    for (n, p1), p2 in zip(t1.policy.named_parameters(), t2.policy.parameters()):
+        assert torch.allclose(p1.grad, p2.grad, atol=1e-6, rtol=1e-4), n
+
+
+def test_ema_weights_are_the_saved_policy(tmp_path):
+    cfg = tiny_config(tmp_path, train={"ema_decay": 0.9, "max_steps": 8})
+    trainer = Trainer(cfg)
+    policy_dir = trainer.fit()
+    saved = _weights(policy_dir)
+    assert all(torch.allclose(saved[k], trainer.ema.shadow[k].to(saved[k].dtype)) for k in saved)
+    raw = trainer.policy.state_dict()
+    assert any(not torch.equal(saved[k], raw[k]) for k in saved if raw[k].is_floating_point())
+    # the checkpoint holds the raw weights; resuming restores the EMA too
+    last = ckpt.latest_checkpoint(cfg.run_dir / "checkpoints")
+    assert all(torch.equal(raw[k], v) for k, v in _weights(last / "policy").items())
+
+
+# ---------------------------------------------------------------------- resume ------------
+def _train_subprocess(cfg_file: Path, env: dict, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "prism.train", str(cfg_file), *extra], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _subprocess_env(**more) -> dict:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]),
+               OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PRISM_TEXT_ENCODER="hash")
+    env.update(more)
+    return env
+
+
+def test_resume_after_sigkill_gives_the_same_weights(tmp_path):
+    steps = 40
+    train_section = {"max_steps": steps, "checkpoint_every": 3, "log_every": 5, "threads": 1, "ema_decay": 0.8,
+                     "augment": {"proprio_noise_std": 0.05}}
+    model = {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32,
+             "memory_steps": 4, "text_dim": 16, "dropout": 0.1, "attn_token_drop": 0.1}  # RNG in the loop
+    ref_cfg = tiny_config(tmp_path, name="reference", model=model, train=train_section)
+    reference = _weights(train(ref_cfg))
+
+    cfg = tiny_config(tmp_path, name="killed", model=model, train=train_section)
+    cfg_file = tmp_path / "killed.yaml"
+    cfg_file.write_text(cfg.to_yaml())
+    env = _subprocess_env(PRISM_TEST_DATA_DELAY="0.01")  # ~40 ms a step: room to kill mid-run
+    proc = _train_subprocess(cfg_file, env)
+    last = cfg.run_dir / "checkpoints" / "last"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if last.is_file() and int(last.read_text().strip()[5:]) >= 9:
+            break
+        time.sleep(0.005)
+    assert proc.poll() is None, "training finished (or died) before it could be killed:\n" + proc.stdout.read()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    proc.stdout.close()
+    killed_at = int(last.read_text().strip()[5:])
+    assert 9 <= killed_at < steps and not (cfg.run_dir / "policy").exists()
+
+    resumed = _train_subprocess(cfg_file, _subprocess_env())
+    out, _ = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, out
+    assert f"{steps - killed_at} steps ({steps}/{steps})" in out
+    final = _weights(cfg.run_dir / "policy")
+    assert final.keys() == reference.keys()
+    diff = {k: float((final[k] - reference[k]).abs().max()) for k in final if not torch.equal(final[k], reference[k])}
+    assert not diff, f"resumed weights differ from the uninterrupted run: {diff}"
+    lines = [json.loads(x)["step"] for x in (cfg.run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert lines == sorted(set(lines)) and lines[-1] == steps   # no duplicate log lines after resume
+
+
+def test_resume_refuses_another_observation_layout_before_training(tmp_path):
+    cfg = tiny_config(tmp_path, train={"max_steps": 4})
+    train(cfg)
+    ck_before = sorted(p.name for p in (cfg.run_dir / "checkpoints").iterdir())
+    other = tiny_config(tmp_path, data={"path": "synthetic:32:b"}, train={"max_steps": 8})
+    with pytest.raises(ckpt.CheckpointError, match=r"another observation layout.*state_dim: checkpoint 5, this run 7"):
+        train(other)
+    assert sorted(p.name for p in (cfg.run_dir / "checkpoints").iterdir()) == ck_before
+    # a changed recipe is refused too, naming what changed
+    with pytest.raises(ConfigError, match=r"train\.lr: 0\.003 -> 0\.001"):
+        train(tiny_config(tmp_path, train={"max_steps": 4, "lr": 1e-3}))
+    # init_from a policy for another layout: refused before the first step
+    with pytest.raises(ckpt.CheckpointError, match="state_dim: checkpoint 5, this run 7"):
+        Trainer(tiny_config(tmp_path, name="ft", data={"path": "synthetic:32:b"},
+                            train={"init_from": str(cfg.run_dir / "policy")}))
+
+
+def test_model_layout_fields_must_agree_with_the_data(tmp_path):
+    with pytest.raises(ConfigError, match=r"model\.state_dim=9 but the dataset gives 5"):
+        Trainer(tiny_config(tmp_path, model={"state_dim": 9}))
+    with pytest.raises(ConfigError, match="train.freeze"):
+        Trainer(tiny_config(tmp_path, train={"freeze": ["no_such_module"]}))
+
+
+def test_cli_rejects_unknown_fields_before_work(tmp_path, capsys):
+    from prism.cli import main
+
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text(tiny_config(tmp_path).to_yaml())
+    assert main(["train", str(cfg_file), "train.warmup=3"]) == 2
+    assert "unknown field 'train.warmup'" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
+    assert main(["train", str(cfg_file), "train.lr=2e-3", "--print-config"]) == 0
+    assert "lr: 0.002" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------- DDP ---------------
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, port: int, cfg_dict: dict, out_dir: str) -> None:
+    import torch.distributed as dist
+
+    from prism.training.distributed import DistInfo
+
+    torch.set_num_threads(1)
+    sys.path.insert(0, str(TESTS))
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), PRISM_TEXT_ENCODER="hash")
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        cfg = RunConfig.from_dict(cfg_dict)
+        data = NoPadDataset(cfg.data.path, memory_steps=4, chunk_size=4, text_dim=16)
+        trainer = Trainer(cfg, dataset=data, dist_info=DistInfo(rank, world, 0, False))
+        loader = iter(trainer._loader(0, 0))
+        micro = [next(loader) for _ in range(cfg.train.grad_accum)]
+        metrics, steps = trainer.compute_gradients(micro)
+        grads = {n: p.grad.detach().clone() for n, p in trainer.policy.named_parameters()}
+        torch.save({"grads": grads, "steps": steps}, os.path.join(out_dir, f"rank{rank}.pt"))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_ddp_two_gloo_processes_match_single_process_gradients(tmp_path):
+    import torch.multiprocessing as mp
+
+    cfg = tiny_config(tmp_path, train={"batch_size": 8, "augment": {}})
+    mp.spawn(_ddp_worker, args=(2, _free_port(), cfg.to_dict(), str(tmp_path)), nprocs=2, join=True)
+    single = Trainer(cfg, dataset=NoPadDataset(cfg.data.path, memory_steps=4, chunk_size=4, text_dim=16))
+    single.compute_gradients([next(iter(single._loader(0, 0)))])
+    ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(2)]
+    assert ranks[0]["steps"] + ranks[1]["steps"] == 8 * 4          # the two shards form the global batch
+    for name, p in single.policy.named_parameters():
+        g0, g1 = ranks[0]["grads"][name], ranks[1]["grads"][name]
+        assert torch.equal(g0, g1), f"ranks disagree on {name} after all-reduce"
+        assert torch.allclose(g0, p.grad, atol=1e-6, rtol=1e-4), name
