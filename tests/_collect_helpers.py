@@ -136,3 +136,18 @@ def make_fake_expert(env, noise: float = 0.0, seed: int | None = None) -> FakeEx
 
 FAKE_FACTORIES = {"env_factory": "_collect_helpers:make_fake_env",
                   "expert_factory": "_collect_helpers:make_fake_expert"}
+
+
+class LazyExpert(FakeExpert):
+    """Never presses: every episode fails, so collection must give up with a clear error."""
+
+    def act(self, obs, info) -> np.ndarray:
+        return np.zeros(ACTION_DIM, np.float32)
+
+
+def make_lazy_expert(env, noise: float = 0.0, seed: int | None = None) -> LazyExpert:
+    return LazyExpert(env, noise=noise, seed=seed)
+
+
+def make_broken_env(task: str, variant: str = "lite", **options):
+    raise RuntimeError(f"simulated env construction failure for {task}")

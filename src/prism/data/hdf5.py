@@ -246,9 +246,11 @@ class DemoFile:
         """Stable sha256 of the file's content, independent of its path and timestamps.
 
         Covers the metadata, every dataset's name/dtype/shape, all low-dim data in full and, for
-        datasets over 4 MiB (images), a sample of rows plus the stored size. Demos written by
-        ReMemBench carry a digest of all their bytes (``content_sha256``), which is used instead,
-        so for those files any change to any pixel changes the hash.
+        datasets over 4 MiB (images), a sample of rows plus the stored size, so it costs a few
+        frame reads per demo instead of a pass over every pixel. Demos written by ReMemBench
+        also carry a digest of all their bytes (``content_sha256``, part of the hashed
+        metadata), so two ReMemBench files with equal hashes hold equal data;
+        :meth:`validate` checks that digest against the stored bytes.
         """
         return self._content_hash
 
@@ -265,8 +267,6 @@ class DemoFile:
                 value = group.attrs[key]
                 raw = value.tobytes() if isinstance(value, np.ndarray) else _text(value).encode()
                 h.update(key.encode() + b"=" + hashlib.sha256(raw).digest())
-            if "content_sha256" in group.attrs:
-                continue  # the writer's digest already covers every byte of the datasets
             for path, ds in sorted(_datasets(group), key=lambda item: item[0]):
                 h.update(f"{path}\0{ds.dtype.str}\0{ds.shape}\0".encode())
                 if ds.shape == () or ds.nbytes <= _FULL_HASH_BYTES:

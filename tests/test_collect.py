@@ -1,0 +1,343 @@
+"""Demonstration collection: file layout, seeds, resume, kill -9 safety, errors, CLI.
+
+Most tests use the fake env/expert of tests/_collect_helpers.py (microseconds per step); one
+test collects real ReMemBench lite episodes once tasks are registered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from _collect_helpers import FAKE_FACTORIES
+from prism.data.hdf5 import DemoFile
+from remembench.collect import (CollectConfig, CollectionError, add_arguments, collect, episode_seed,
+                                run)
+
+TESTS_DIR = Path(__file__).parent
+REPO_SRC = TESTS_DIR.parent / "src"
+
+
+def fake_collect(out, episodes, **kw):
+    kw.setdefault("workers", 1)
+    kw.setdefault("seed", 3)
+    kw.setdefault("camera_size", 8)
+    kw.setdefault("progress", False)
+    return collect("Fake", episodes, out, **{**FAKE_FACTORIES, **kw})
+
+
+def demo_actions(path) -> list[np.ndarray]:
+    with DemoFile(path) as f:
+        return [f.actions(d) for d in f.demo_keys]
+
+
+def subprocess_env(step_delay: float = 0.0) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(TESTS_DIR), str(REPO_SRC), env.get("PYTHONPATH", "")])
+    env["FAKE_ENV_STEP_DELAY"] = str(step_delay)
+    return env
+
+
+def cli_command(out: Path, episodes: int, workers: int) -> list[str]:
+    return [sys.executable, "-m", "remembench.collect", "Fake", "--episodes", str(episodes),
+            "--out", str(out), "--workers", str(workers), "--seed", "3", "--camera-size", "8",
+            "--quiet", "--env-factory", FAKE_FACTORIES["env_factory"],
+            "--expert-factory", FAKE_FACTORIES["expert_factory"]]
+
+
+# ----------------------------------------------------------------------------- layout and seeds
+
+def test_collected_file_has_robomimic_layout_with_robocasa_keys(tmp_path):
+    out = fake_collect(tmp_path / "demos.hdf5", 6)
+    with h5py.File(out, "r") as f:
+        data = f["data"]
+        env_args = json.loads(data.attrs["env_args"])
+        assert env_args["env_name"] == "remembench/Fake-lite-v0" and "env_kwargs" in env_args
+        assert sorted(data) == [f"demo_{i}" for i in range(6)]
+        total = 0
+        attempts = []
+        for i in range(6):
+            demo = data[f"demo_{i}"]
+            n = int(demo.attrs["num_samples"])
+            total += n
+            assert demo["actions"].shape == (n, 11) and demo["actions"].dtype == np.float32
+            assert demo["states"].shape[0] == n and demo["states"].dtype == np.float64
+            obs = demo["obs"]
+            assert sorted(obs) == ["robot0_agentview_center_image", "robot0_eef_pos",
+                                   "robot0_eye_in_hand_image", "robot0_gripper_qpos"]
+            assert "instruction" not in obs
+            img = obs["robot0_agentview_center_image"]
+            assert img.shape == (n, 8, 8, 3) and img.dtype == np.uint8
+            assert obs["robot0_eef_pos"].shape == (n, 3)
+            assert demo.attrs["model_file"].startswith("<mujoco")
+            meta = json.loads(demo.attrs["ep_meta"])
+            assert meta["lang"] == meta["instruction"] == f"press the button {meta['target_presses']} times"
+            assert meta["episode_index"] == i and meta["memory_variable"] == "presses_remaining"
+            assert meta["seed"] == episode_seed(3, i, meta["attempt"])
+            assert meta["success"] is True and meta["solvable"] is True
+            attempts.append(meta["attempt"])
+            # the expert presses once per remembered count: the recorded actions carry it
+            assert int((demo["actions"][:, 10] > 0.5).sum()) == meta["target_presses"]
+        assert data.attrs["total"] == total
+        assert max(attempts) > 0, "some seeds are unsolvable in the fake env; they must be skipped"
+    assert not (tmp_path / "demos.hdf5.parts").exists(), "parts are removed after the merge"
+    DemoFile(out).validate()
+
+
+def test_obs_rows_are_the_observation_before_each_action(tmp_path):
+    """obs[t] is what the expert saw when choosing actions[t] (robomimic's convention)."""
+    out = fake_collect(tmp_path / "d.hdf5", 2, seed=11)
+    with DemoFile(out) as f:
+        for demo in f.demo_keys:
+            presses = np.cumsum(f.actions(demo)[:, 10] > 0.5)
+            qpos = f.obs(demo, "robot0_gripper_qpos")[:, 0]
+            np.testing.assert_allclose(qpos[1:], 0.01 * presses[:-1], atol=1e-6)
+            assert qpos[0] == 0.0
+
+
+def test_episode_seeds_are_deterministic_and_distinct():
+    seeds = {episode_seed(0, i, a) for i in range(200) for a in range(5)}
+    assert len(seeds) == 1000
+    assert episode_seed(7, 3, 1) == episode_seed(7, 3, 1)
+    assert episode_seed(7, 3, 1) != episode_seed(8, 3, 1)
+    assert all(0 <= s < 2**32 for s in seeds)
+
+
+def test_no_render_stores_only_low_dim_keys(tmp_path):
+    out = fake_collect(tmp_path / "d.hdf5", 2, render=False)
+    with DemoFile(out) as f:
+        assert f.obs_keys == ["robot0_eef_pos", "robot0_gripper_qpos"]
+
+
+def test_two_worker_processes_give_the_same_file_content(tmp_path):
+    one = fake_collect(tmp_path / "one.hdf5", 5, workers=1)
+    two = fake_collect(tmp_path / "two.hdf5", 5, workers=2)
+    with DemoFile(one) as a, DemoFile(two) as b:
+        assert a.content_hash() == b.content_hash()
+        for d in a.demo_keys:
+            np.testing.assert_array_equal(a.obs(d, "robot0_agentview_center_image"),
+                                          b.obs(d, "robot0_agentview_center_image"))
+
+
+# ----------------------------------------------------------------------------- resume
+
+def test_rerun_is_a_noop_and_a_larger_n_extends_the_file(tmp_path):
+    out = tmp_path / "d.hdf5"
+    fake_collect(out, 3)
+    first = demo_actions(out)
+    mtime = out.stat().st_mtime_ns
+    fake_collect(out, 3)
+    assert out.stat().st_mtime_ns == mtime, "a complete file is left untouched"
+    fake_collect(out, 5)
+    extended = demo_actions(out)
+    assert len(extended) == 5
+    for a, b in zip(first, extended):
+        np.testing.assert_array_equal(a, b)
+    reference = demo_actions(fake_collect(tmp_path / "ref.hdf5", 5))
+    for a, b in zip(reference, extended):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_resume_refuses_other_settings_and_smaller_n(tmp_path):
+    out = tmp_path / "d.hdf5"
+    fake_collect(out, 3, seed=3)
+    with pytest.raises(CollectionError, match=r"seed: 3 there vs 4 now"):
+        fake_collect(out, 3, seed=4)
+    with pytest.raises(CollectionError, match=r"already holds 3 episodes"):
+        fake_collect(out, 2)
+
+
+def test_refuses_to_overwrite_a_foreign_file(tmp_path):
+    out = tmp_path / "theirs.hdf5"
+    with h5py.File(out, "w") as f:
+        f.create_group("data/demo_0").create_dataset("actions", data=np.zeros((2, 7)))
+    with pytest.raises(CollectionError, match="not written by `remembench collect`"):
+        fake_collect(out, 2)
+
+
+def test_interrupted_merge_keeps_the_previous_file_and_resumes(tmp_path, monkeypatch):
+    out = tmp_path / "d.hdf5"
+    fake_collect(out, 3)
+    before = DemoFile(out).content_hash()
+    calls = {"n": 0}
+    real_copy = h5py.Group.copy
+
+    def failing_copy(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt("simulated interruption in the middle of the merge")
+        return real_copy(self, *args, **kwargs)
+
+    monkeypatch.setattr(h5py.Group, "copy", failing_copy)
+    with pytest.raises(KeyboardInterrupt):
+        fake_collect(out, 5)
+    monkeypatch.setattr(h5py.Group, "copy", real_copy)
+    assert DemoFile(out).content_hash() == before, "the old file is intact"
+    assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name], "no temporary file is left"
+    assert sorted(p.name for p in (tmp_path / "d.hdf5.parts").iterdir()) == [
+        "episode_000003.hdf5", "episode_000004.hdf5"]
+    fake_collect(out, 5)
+    assert len(demo_actions(out)) == 5
+
+
+def test_stale_temporaries_and_a_corrupt_part_are_cleaned_up(tmp_path, capsys):
+    out = tmp_path / "d.hdf5"
+    parts = tmp_path / "d.hdf5.parts"
+    parts.mkdir()
+    (tmp_path / ".d.hdf5.tmp-999999").write_bytes(b"half a merge")
+    (parts / ".episode_000001.hdf5.tmp-999999").write_bytes(b"half an episode")
+    (parts / "episode_000000.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 50)  # damaged
+    fake_collect(out, 3)
+    assert "removing unreadable part" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".d.hdf5.lock", "d.hdf5"]
+    reference = demo_actions(fake_collect(tmp_path / "ref.hdf5", 3))
+    for a, b in zip(reference, demo_actions(out)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_second_collection_on_the_same_file_is_refused(tmp_path):
+    import fcntl
+
+    out = tmp_path / "d.hdf5"
+    with open(tmp_path / ".d.hdf5.lock", "a+") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        with pytest.raises(CollectionError, match="another collection is writing"):
+            fake_collect(out, 2)
+
+
+def _children_of(pid: int) -> set[int]:
+    kids: set[int] = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with open(task / "children") as fh:
+            kids.update(int(x) for x in fh.read().split())
+    return kids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
+def test_kill_9_during_collection_then_resume_gives_exactly_n(tmp_path):
+    out = tmp_path / "demos.hdf5"
+    parts = tmp_path / "demos.hdf5.parts"
+    n = 12
+    proc = subprocess.Popen(cli_command(out, n, workers=2), env=subprocess_env(step_delay=0.03),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        done = list(parts.glob("episode_*.hdf5")) if parts.exists() else []
+        if len(done) >= 3 or proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, f"collection ended before it could be killed: {proc.communicate()}"
+    workers = _children_of(proc.pid)
+    assert len(workers) == 2
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+    proc.stdout.close()
+    proc.stderr.close()
+    deadline = time.monotonic() + 20
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers), "workers die with the killed collection"
+
+    finished = sorted(parts.glob("episode_*.hdf5"))
+    assert 3 <= len(finished) < n
+    for p in finished:  # every finished episode is a readable robomimic file
+        with DemoFile(p) as f:
+            f.validate()
+            assert f.num_samples("demo_0") > 0
+    assert not out.exists()
+
+    resumed = subprocess.run(cli_command(out, n, workers=2), env=subprocess_env(),
+                             capture_output=True, text=True, timeout=120)
+    assert resumed.returncode == 0, resumed.stderr
+    reference = fake_collect(tmp_path / "uninterrupted.hdf5", n)
+    with DemoFile(out) as got, DemoFile(reference) as want:
+        got.validate()
+        assert got.demo_keys == [f"demo_{i}" for i in range(n)]
+        assert [got.ep_meta(d)["episode_index"] for d in got.demo_keys] == list(range(n))
+        assert got.content_hash() == want.content_hash()
+    assert not parts.exists()
+
+
+# ----------------------------------------------------------------------------- errors and CLI
+
+def test_config_errors_name_the_field():
+    base = dict(task="Fake", episodes=2, out=Path("x.hdf5"))
+    for field, value in [("episodes", 0), ("workers", 0), ("seed", -1), ("camera_size", 2),
+                         ("horizon", 0), ("compression", "zstd"), ("env_factory", "no_colon")]:
+        with pytest.raises(CollectionError, match=field):
+            CollectConfig(**{**base, field: value})
+    with pytest.raises(CollectionError, match=r"\.hdf5"):
+        CollectConfig(**{**base, "out": Path("x.txt")})
+
+
+def test_expert_that_never_succeeds_gives_up_with_a_clear_error(tmp_path):
+    with pytest.raises(CollectionError, match=r"failed on 3 consecutive seeds for episode 0"):
+        fake_collect(tmp_path / "d.hdf5", 2, max_attempts=3,
+                     expert_factory="_collect_helpers:make_lazy_expert")
+
+
+def test_worker_failure_is_reported_with_its_cause(tmp_path):
+    with pytest.raises(CollectionError, match="simulated env construction failure"):
+        fake_collect(tmp_path / "d.hdf5", 4, workers=2, env_factory="_collect_helpers:make_broken_env")
+
+
+def test_cli_collects_and_reports_errors(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    out = tmp_path / "cli.hdf5"
+    args = parser.parse_args(["Fake", "--episodes", "2", "--out", str(out), "--camera-size", "8",
+                              "--env-factory", FAKE_FACTORIES["env_factory"],
+                              "--expert-factory", FAKE_FACTORIES["expert_factory"]])
+    assert run(args) == 0
+    assert "2 demos of Fake-lite" in capsys.readouterr().out
+    with DemoFile(out) as f:
+        assert len(f.demo_keys) == 2
+    bad = parser.parse_args(["Fake", "--episodes", "0", "--out", str(out)])
+    assert run(bad) == 2
+    assert "episodes must be an integer >= 1" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- real tasks
+
+def _real_tasks() -> list[str]:
+    try:
+        import remembench
+
+        return list(remembench.available_tasks())
+    except (ImportError, AttributeError):
+        return []
+
+
+@pytest.mark.skipif(not _real_tasks(), reason="no ReMemBench tasks are registered yet")
+def test_collects_two_real_lite_episodes(tmp_path):
+    import remembench
+
+    task = _real_tasks()[0]
+    out = collect(task, 2, tmp_path / "real.hdf5", workers=1, seed=0, camera_size=64, progress=False)
+    with DemoFile(out) as f:
+        f.validate()
+        assert f.format == "remembench" and len(f.demo_keys) == 2
+        assert {"robot0_agentview_center_image", "robot0_eye_in_hand_image"} <= set(f.obs_keys)
+        assert set(remembench.PROPRIO_KEYS) <= set(f.obs_keys)
+        for d in f.demo_keys:
+            assert f.actions(d).shape[1] == 11
+            assert f.instruction(d) and f.ep_meta(d)["memory_variable"]
+            assert f.obs(d, "robot0_agentview_center_image", 0).shape == (64, 64, 3)
