@@ -120,6 +120,23 @@ def test_nomem_sees_only_the_current_step_and_previous_action():
     assert not torch.allclose(out[:, 2], base[:, 2], atol=1e-3)
 
 
+def test_memoryless_policy_has_no_clock():
+    """Same observation at step 1 and step 7: a memoryless policy must answer the same (no absolute time)."""
+    torch.manual_seed(0)
+    p = small("prism-nomem")
+    batch = random_batch(p.config, steps=8)
+    for k, v in batch.items():
+        if k != "task":
+            v[:, 7] = v[:, 1]
+    batch["action"][:, 6] = batch["action"][:, 0]  # same previous action too
+    out = p.predict_action_chunk(batch)
+    assert torch.allclose(out[:, 7], out[:, 1], atol=1e-5)
+    # the paper's static prefix under RoPE would leak the step index
+    q = small("prism-nomem", language="prefix")
+    out = q.predict_action_chunk(batch)
+    assert not torch.allclose(out[:, 7], out[:, 1], atol=1e-4)
+
+
 def test_start_padding_is_invisible():
     """A window padded at the start gives the same outputs as the unpadded window."""
     torch.manual_seed(0)
@@ -141,10 +158,10 @@ def test_start_padding_is_invisible():
 
 # --------------------------------------------------------------------------- streaming ---
 @pytest.mark.parametrize("name", CORE)
-@pytest.mark.parametrize("gate", ["mlp", "sink"])
-def test_streaming_equals_batch_within_and_beyond_memory(name, gate):
+@pytest.mark.parametrize("gate,language", [("mlp", "step"), ("sink", "step"), ("mlp", "prefix")])
+def test_streaming_equals_batch_within_and_beyond_memory(name, gate, language):
     torch.manual_seed(0)
-    p = small(name, gate=gate)
+    p = small(name, gate=gate, language=language)
     batch = random_batch(p.config, steps=9)  # n = 4 (1 for nomem): covers t <= n and the rolling window
     assert torch.allclose(stream(p, batch), p.predict_action_chunk(batch), atol=1e-5)
 
@@ -168,7 +185,7 @@ def test_kv_cache_holds_compressed_tokens_for_prism_and_all_tokens_for_full():
         for t in range(7):
             p.select_action(step_obs(batch, t))
             sizes.append(p.cached_tokens())
-        prefix = 1
+        prefix = 0  # language="step": the instruction rides on each step's proprio token
         # after step t the cache holds min(t+1, n-1) steps the next query can still see, plus the prefix
         expected = [prefix + per_step * min(t + 1, n - 1) for t in range(7)]
         assert sizes == expected, (p.name, sizes, expected)

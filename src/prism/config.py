@@ -41,7 +41,12 @@ class PolicyConfig:
       vision_encoder     None: the batch carries ``observation.features.*``;
                          "cnn" / "vit": the policy encodes ``observation.images.*`` itself
       image_size         square image side for a trainable vision encoder
-      use_language       whether the ``task`` instruction is a prefix token
+      use_language       whether the policy reads the ``task`` instruction
+      language           "step": the instruction embedding is added to every step's proprio
+                         token (default: attention stays purely relative in time);
+                         "prefix": a static prefix token as in the paper. Caution: an unrotated
+                         prefix under temporal RoPE lets attention read absolute time, a clock
+                         that even a memoryless policy can use on timing tasks.
       text_dim           width of an instruction embedding (MiniLM: 384)
     Memory and prediction
       memory_steps       memory budget n: at step t the policy sees steps t-n+1 .. t
@@ -66,6 +71,7 @@ class PolicyConfig:
     vision_encoder: str | None = None
     image_size: int = 128
     use_language: bool = True
+    language: str = "step"
     text_dim: int = 384
     memory_steps: int = 64
     chunk_size: int = 32
@@ -99,6 +105,7 @@ class PolicyConfig:
         _check((self.d_model // self.n_heads) % 2 == 0,
                f"d_model / n_heads must be even for rotary embeddings, got {self.d_model // self.n_heads}")
         _check(self.gate in GATES, f"gate must be one of {GATES}, got {self.gate!r}")
+        _check(self.language in ("step", "prefix"), f"language must be 'step' or 'prefix', got {self.language!r}")
         _check(self.loss in LOSSES, f"loss must be one of {LOSSES}, got {self.loss!r}")
         _check(self.vision_encoder in (None, "cnn", "vit"),
                f"vision_encoder must be None, 'cnn' or 'vit', got {self.vision_encoder!r}")

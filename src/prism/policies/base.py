@@ -79,9 +79,14 @@ class ObservationTokenizer(nn.Module):
             x = x.float() / 255.0
         return self.vision(x).reshape(*lead, self.cfg.tokens_per_camera, self.cfg.feature_dim)
 
-    def forward(self, state: Tensor, features: list[Tensor], prev_action: Tensor, prev_valid: Tensor) -> Tensor:
-        """state (..., Dp), features per camera (..., K, D), prev_action (..., Da), prev_valid (...)."""
-        s = (self.state_proj(state) + self.type_embed[0]).unsqueeze(-2)
+    def forward(self, state: Tensor, features: list[Tensor], prev_action: Tensor, prev_valid: Tensor,
+                language: Tensor | None = None) -> Tensor:
+        """state (..., Dp), features per camera (..., K, D), prev_action (..., Da), prev_valid (...);
+        language (B, d) from :meth:`step_language`, added to the proprio token of every step."""
+        s = self.state_proj(state) + self.type_embed[0]
+        if language is not None:
+            s = s + language.view(language.shape[0], *([1] * (s.dim() - 2)), -1)
+        s = s.unsqueeze(-2)
         a = torch.where(prev_valid[..., None], self.action_proj(prev_action), self.no_action)
         a = (a + self.type_embed[1]).unsqueeze(-2)
         parts = [s]
@@ -91,10 +96,19 @@ class ObservationTokenizer(nn.Module):
         return torch.cat(parts, dim=-2)
 
     def prefix(self, text: Tensor | None) -> Tensor | None:
-        if self.text_proj is None or text is None:
+        """(B, L, d) static prefix tokens (``language="prefix"``)."""
+        if self.text_proj is None or text is None or self.cfg.language != "prefix":
             return None
         if text.dim() == 2:
             text = text[:, None]
+        return self.text_proj(text)
+
+    def step_language(self, text: Tensor | None) -> Tensor | None:
+        """(B, d) instruction vector added to each step (``language="step"``)."""
+        if self.text_proj is None or text is None or self.cfg.language != "step":
+            return None
+        if text.dim() == 3:
+            text = text.mean(1)
         return self.text_proj(text)
 
 
@@ -151,6 +165,7 @@ class Policy(nn.Module):
         self._t = 0
         self._batch_size = 0
         self._prefix: Tensor | None = None
+        self._language: Tensor | None = None
 
     # ---------------------------------------------------------------- backbone interface --
     def encode(self, tokens: Tensor, prefix: Tensor | None, timestep: Tensor, step_pad: Tensor) -> Tensor:
@@ -242,8 +257,9 @@ class Policy(nn.Module):
             p0 = _get(batch, "observation.previous_action", (b, self.config.action_dim))
             prev[:, 0] = self.normalizer.action(p0)
             prev_valid[:, 0] = ~_get_mask(batch, "observation.previous_action_is_pad", (b,), device)
-        tokens = self.tokenizer(state, feats, prev, prev_valid)
-        prefix = self.tokenizer.prefix(self._text(batch.get("task"), b))
+        text = self._text(batch.get("task"), b)
+        tokens = self.tokenizer(state, feats, prev, prev_valid, self.tokenizer.step_language(text))
+        prefix = self.tokenizer.prefix(text)
         if "observation.timestep" in batch:
             timestep = batch["observation.timestep"]
             if not isinstance(timestep, Tensor) or tuple(timestep.shape) != (b, t):
@@ -286,7 +302,7 @@ class Policy(nn.Module):
         """Start new episodes: clears the KV cache / recurrent state."""
         self._batch_size = batch_size
         self._t = 0
-        self._prefix = None
+        self._prefix = self._language = None
         self._memory = self.init_memory(batch_size)
 
     @torch.no_grad()
@@ -303,9 +319,10 @@ class Policy(nn.Module):
         if obs.get("action") is not None and self._t > 0:
             prev = self.normalizer.action(_get(obs, "action", (b, self.config.action_dim)))
             prev_valid[:] = True
-        tokens = self.tokenizer(state, feats, prev, prev_valid)
         if self._t == 0:
-            self._prefix = self.tokenizer.prefix(self._text(obs.get("task"), b))
+            text = self._text(obs.get("task"), b)
+            self._prefix, self._language = self.tokenizer.prefix(text), self.tokenizer.step_language(text)
+        tokens = self.tokenizer(state, feats, prev, prev_valid, self._language)
         feat = self.encode_step(tokens, self._prefix, self._t, self._memory)
         self._t += 1
         return self.normalizer.unaction(self.head(feat)[0])
