@@ -213,6 +213,8 @@ class DemoFile:
         if isinstance(index, (int, np.integer, slice)):
             return self._read(demo, f"obs/{key}", index)
         idx = np.asarray(index)
+        if idx.size == 0:
+            idx = idx.astype(np.int64)
         if idx.dtype.kind not in "iu":
             raise TypeError(f"obs index must be an int, a slice or integer indices, got {idx.dtype}")
         n = ds.shape[0]
