@@ -455,3 +455,38 @@ def test_ddp_two_gloo_processes_match_single_process_gradients(tmp_path):
         g0, g1 = ranks[0]["grads"][name], ranks[1]["grads"][name]
         assert torch.equal(g0, g1), f"ranks disagree on {name} after all-reduce"
         assert torch.allclose(g0, p.grad, atol=1e-6, rtol=1e-4), name
+
+
+def test_torchrun_two_processes_train_like_one(tmp_path):
+    """The CLI under torchrun (gloo on CPU) ends at the weights of a single-process run on the same
+    global batches (no padding, no augmentation: DDP's mean of rank means is the global mean)."""
+    cfg = tiny_config(tmp_path, data={"dataset": "test_train:NoPadDataset"},
+                      train={"batch_size": 8, "augment": {}, "max_steps": 6, "threads": 1})
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text(cfg.to_yaml())
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone",
+           "-m", "prism.train", str(cfg_file), "name=ddp"]
+    out = subprocess.run(cmd, env=_subprocess_env(), capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    info = json.loads((cfg.run_dir.parent / "ddp" / "run_info.json").read_text())
+    assert info["world_size"] == 2
+    single = _weights(train(cfg))
+    ddp = _weights(cfg.run_dir.parent / "ddp" / "policy")
+    for k in single:
+        assert torch.allclose(single[k], ddp[k], atol=2e-5), k
+
+
+def test_throughput_benchmark_quick_writes_json(tmp_path):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import bench_train_throughput as bench
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    out = tmp_path / "t.json"
+    assert bench.main(["--quick", "--policies", "prism", "full", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    rows = {(r["policy"], r["memory_steps"]): r for r in report["results"]}
+    assert set(rows) == {("prism", 4), ("prism", 8), ("full", 4), ("full", 8)}
+    # every step of every window is supervised: 2 windows x n steps per optimizer step
+    assert all(r["timesteps_per_s"] == pytest.approx(r["steps_per_s"] * 2 * n) for (_, n), r in rows.items())
+    torch.set_num_threads(1)
