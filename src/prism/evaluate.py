@@ -1,0 +1,166 @@
+"""Closed-loop evaluation of a trained policy in ReMemBench.
+
+    prism eval runs/quickstart/policy --task CookMeat --trials 20 --seeds 0 1 --json out/eval.json
+
+Rollouts stream the policy (``reset`` + ``select_action``, one call every memory stride,
+executing that many actions of each chunk) with environments in parallel subprocesses. A
+crashed environment is reported and its trial retried. Writes per-task and per-category
+success with trial counts (JSON + markdown), MP4s of the first trials, and the mean
+post-attention gate value per step (PNG). Evaluation seeds never overlap collection seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .evaluation.agents import PolicyAgent
+from .evaluation.report import category_table, markdown_table, plot_gate_trace, write_json, write_videos
+from .evaluation.runner import RolloutConfig, RolloutResult, run_rollouts
+
+TRAINING_DATA_FILE = "training_data.json"
+CATEGORY_NAMES = {"spatial": "spatial", "prospective": "prospective", "associative": "object-associative",
+                  "object_set": "object-set"}
+
+
+class EvaluationError(ValueError):
+    """The checkpoint and the requested evaluation do not fit together."""
+
+
+def task_category(task: str) -> str:
+    from remembench.registry import TASKS, task_class
+
+    cls = task_class(task)
+    return getattr(cls, "category", None) or CATEGORY_NAMES.get(TASKS[task][0].rsplit(".", 1)[-1], "uncategorised")
+
+
+@dataclass
+class Checkpoint:
+    """A policy folder plus what the evaluator needs to feed it: the observation adapter and the
+    training data's memory stride and tasks."""
+
+    path: Path
+    policy: Any
+    adapter: Any
+    memory_stride: int
+    tasks: list[str]
+
+    @classmethod
+    def load(cls, path: str | Path, memory_stride: int | None = None) -> "Checkpoint":
+        from .data.observation_adapter import ADAPTER_FILE, ObservationAdapter
+        from .policies import load_policy
+
+        path = Path(path)
+        if not (path / "config.json").exists() and (path / "policy" / "config.json").exists():
+            path = path / "policy"  # a run folder was given
+        policy = load_policy(path)
+        adapter_file = path / ADAPTER_FILE
+        if not adapter_file.exists():
+            raise EvaluationError(f"{adapter_file} is missing: the evaluator needs the observation adapter the "
+                                  "policy was trained with (written by `prism train`)")
+        adapter = ObservationAdapter.load(adapter_file)
+        info = {}
+        if (path / TRAINING_DATA_FILE).exists():
+            info = json.loads((path / TRAINING_DATA_FILE).read_text())
+        stride = memory_stride or int(info.get("memory_stride", 1))
+        return cls(path, policy, adapter, stride, list(info.get("tasks", [])))
+
+    def check_task(self, task: str, allow_other: bool = False) -> None:
+        if self.tasks and task not in self.tasks and not allow_other:
+            raise EvaluationError(f"checkpoint {self.path} was trained on {self.tasks}, not on {task!r}; "
+                                  "evaluate one of those, or pass --allow-other-task to run it anyway")
+
+    def check_layout(self, task: str, variant: str, camera_size: int) -> None:
+        """Build one env and check its observation against the adapter and the policy config."""
+        import numpy as np
+
+        import remembench
+
+        env = remembench.make(task, variant, camera_size=camera_size)
+        try:
+            obs, _ = env.reset(seed=0)
+        finally:
+            env.close()
+        missing = [k for k in self.adapter.state_keys if k not in obs]
+        missing += [f"{c}_image" for c in self.adapter.cameras if f"{c}_image" not in obs]
+        if missing:
+            raise EvaluationError(f"{task}-{variant} observations lack {missing} that checkpoint {self.path} "
+                                  f"reads; it was trained on another observation layout (env has {sorted(obs)})")
+        state_dim = sum(int(np.asarray(obs[k]).size) for k in self.adapter.state_keys)
+        if state_dim != self.policy.config.state_dim:
+            raise EvaluationError(f"the adapter's state keys give {state_dim} values in {task}-{variant}, the "
+                                  f"policy expects state_dim={self.policy.config.state_dim}: another observation layout")
+
+
+def evaluate_checkpoint(ckpt: Checkpoint, cfg: RolloutConfig, device: str = "cpu", progress: bool = True) -> RolloutResult:
+    agent = PolicyAgent(ckpt.policy, ckpt.adapter, memory_stride=ckpt.memory_stride, device=device)
+    return run_rollouts(agent, cfg, progress=progress)
+
+
+def write_report(results: list[RolloutResult], out_dir: Path, json_path: Path, policy_name: str,
+                 checkpoint: str, memory_stride: int, extra: dict | None = None) -> dict:
+    cats = category_table(results, {r.task: task_category(r.task) for r in results})
+    rows = [{"policy": policy_name, **r.to_dict()} for r in results]
+    md = markdown_table(rows, cats)
+    videos = []
+    for r in results:
+        videos += [str(p) for p in write_videos(r, out_dir / "videos")]
+    gate_png = plot_gate_trace({f"{policy_name} {r.task}": r.gate_trace for r in results},
+                               out_dir / f"gate_trace_{policy_name}.png", memory_stride=memory_stride)
+    data = {"policy": policy_name, "checkpoint": checkpoint, "tasks": {r.task: r.to_dict() for r in results},
+            "categories": cats, "videos": videos, "gate_trace_png": str(gate_png) if gate_png else None,
+            "markdown": md, **(extra or {})}
+    write_json(json_path, data)
+    (out_dir / "results.md").write_text(md)
+    return data
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("checkpoint", type=Path, help="policy folder written by `prism train` (or its run folder)")
+    p.add_argument("--task", nargs="+", required=True, help="ReMemBench task name(s), e.g. CookMeat")
+    p.add_argument("--variant", default="lite", choices=["lite", "full"])
+    p.add_argument("--trials", type=int, default=10, help="trials per evaluation seed")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="evaluation seeds (trial i of seed s uses "
+                   "env seed 1_000_000 + 10_000*s + i, disjoint from collection seeds)")
+    p.add_argument("--json", type=Path, required=True, help="results file")
+    p.add_argument("--out", type=Path, help="folder for videos, plots and results.md (default: beside --json)")
+    p.add_argument("--num-envs", type=int, default=2, help="parallel environment processes")
+    p.add_argument("--videos", type=int, default=2, help="trials per task saved as MP4")
+    p.add_argument("--camera-size", type=int, default=128)
+    p.add_argument("--memory-stride", type=int, help="override the training data's memory stride")
+    p.add_argument("--retries", type=int, default=2, help="retries of a trial whose environment crashed")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--allow-other-task", action="store_true", help="evaluate on a task the checkpoint was not trained on")
+
+
+def run(args: argparse.Namespace) -> int:
+    import remembench
+
+    unknown = [t for t in args.task if t not in remembench.available_tasks()]
+    if unknown:
+        print(f"prism eval: unknown task(s) {unknown}; available: {', '.join(remembench.available_tasks())}",
+              file=sys.stderr)
+        return 2
+    try:
+        ckpt = Checkpoint.load(args.checkpoint, args.memory_stride)
+        for t in args.task:
+            ckpt.check_task(t, args.allow_other_task)
+            ckpt.check_layout(t, args.variant, args.camera_size)
+    except (EvaluationError, FileNotFoundError, KeyError, ValueError) as e:
+        print(f"prism eval: {e}", file=sys.stderr)
+        return 2
+    out_dir = args.out or args.json.parent
+    results = []
+    for t in args.task:
+        cfg = RolloutConfig(task=t, variant=args.variant, trials=args.trials, seeds=tuple(args.seeds),
+                            num_envs=args.num_envs, video_trials=args.videos, retries=args.retries,
+                            camera_size=args.camera_size)
+        results.append(evaluate_checkpoint(ckpt, cfg, args.device))
+    data = write_report(results, out_dir, args.json, ckpt.policy.name, str(ckpt.path), ckpt.memory_stride)
+    print(data["markdown"])
+    print(f"wrote {args.json}")
+    return 0

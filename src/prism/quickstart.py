@@ -1,0 +1,186 @@
+"""The main job, end to end on a fresh machine: does memory matter?
+
+    prism quickstart [--smoke] [--json outputs/quickstart/result.json]
+
+1. collect expert demonstrations of one lite ReMemBench task (parallel, resumable),
+2. encode every frame once with a frozen encoder (feature cache),
+3. train PRISM and PRISM-without-memory (``prism-nomem``, memory budget n=1) with the same
+   recipe, data and seed,
+4. evaluate both in closed loop on held-out seeds,
+5. print the table; save result JSON, a success plot, rollout videos and the gate trace.
+
+Every stage resumes: rerunning after an interruption keeps finished demonstrations, the
+feature cache and training checkpoints. ``--smoke`` runs the same path at toy size (minutes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import yaml
+
+DEFAULT_TASK = "WashAndReturnToContainer"
+POLICIES = ("prism", "prism-nomem")
+
+
+def _configs_dir() -> Path:
+    return Path(__file__).resolve().parents[2] / "configs"
+
+
+@dataclass
+class QuickstartConfig:
+    task: str = DEFAULT_TASK
+    variant: str = "lite"
+    episodes: int = 40
+    workers: int = 2
+    collect_seed: int = 0
+    encoder_id: str = "patch16"
+    recipe: str = "quickstart.yaml"
+    train_overrides: list[str] = field(default_factory=list)
+    eval_trials: int = 20
+    eval_seeds: tuple[int, ...] = (0,)
+    num_envs: int = 2
+    videos: int = 1
+    out: Path = Path("outputs/quickstart")
+    smoke: bool = False
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        self.eval_seeds = tuple(self.eval_seeds)
+        for name in ("episodes", "workers", "eval_trials", "num_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    @classmethod
+    def smoke_test(cls, **kw) -> "QuickstartConfig":
+        base = dict(episodes=3, eval_trials=2, videos=1, smoke=True,
+                    train_overrides=["train.max_steps=20", "train.batch_size=4", "train.warmup_steps=2",
+                                     "train.checkpoint_every=10", "train.log_every=5",
+                                     "model.d_model=32", "model.head_hidden=64"])
+        base.update(kw)
+        return cls(**base)
+
+
+def _stage(msg: str) -> float:
+    print(f"\n== {msg}", flush=True)
+    return time.perf_counter()
+
+
+def run_quickstart(cfg: QuickstartConfig) -> dict:
+    import remembench
+    from remembench.collect import collect
+
+    from .data.features import build_feature_cache
+    from .evaluate import Checkpoint, write_report
+    from .evaluation.report import markdown_table, plot_gate_trace
+    from .evaluation.runner import RolloutConfig
+    from .evaluate import evaluate_checkpoint
+    from .run_config import RunConfig
+    from .train import train
+
+    if cfg.task not in remembench.available_tasks():
+        raise ValueError(f"unknown task {cfg.task!r}; available: {', '.join(remembench.available_tasks())}")
+    timings: dict[str, float] = {}
+    cfg.out.mkdir(parents=True, exist_ok=True)
+
+    t0 = _stage(f"1/4 collect {cfg.episodes} expert demonstrations of {cfg.task}-{cfg.variant}")
+    dataset = cfg.out / "data" / f"{cfg.task}-{cfg.variant}.hdf5"
+    collect(cfg.task, cfg.episodes, dataset, workers=cfg.workers, seed=cfg.collect_seed, variant=cfg.variant)
+    timings["collect_s"] = time.perf_counter() - t0
+
+    t0 = _stage(f"2/4 encode every frame with the frozen encoder {cfg.encoder_id!r}")
+    build_feature_cache(dataset, cfg.encoder_id)
+    timings["features_s"] = time.perf_counter() - t0
+
+    recipe = _configs_dir() / cfg.recipe
+    if not recipe.exists():
+        raise FileNotFoundError(f"training recipe {recipe} not found (run from a clone of the repository)")
+    rows, evals, traces = [], {}, {}
+    for name in POLICIES:
+        t0 = _stage(f"3/4 train {name}")
+        overrides = [f"name={name}", f"output_dir={cfg.out / 'runs'}", f"model.policy={name}",
+                     f"data.path={dataset}", f"data.encoder_id={cfg.encoder_id}", *cfg.train_overrides]
+        if name == "prism-nomem":
+            overrides.append("model.memory_steps=1")
+        run_cfg = RunConfig.load(recipe, overrides)
+        policy_dir = train(run_cfg)
+        timings[f"train_{name}_s"] = time.perf_counter() - t0
+
+        t0 = _stage(f"4/4 evaluate {name}: {cfg.eval_trials * len(cfg.eval_seeds)} closed-loop trials")
+        ckpt = Checkpoint.load(policy_dir)
+        ckpt.check_task(cfg.task)
+        ckpt.check_layout(cfg.task, cfg.variant, 128)
+        rcfg = RolloutConfig(task=cfg.task, variant=cfg.variant, trials=cfg.eval_trials, seeds=cfg.eval_seeds,
+                             num_envs=cfg.num_envs, video_trials=cfg.videos)
+        result = evaluate_checkpoint(ckpt, rcfg)
+        write_report([result], cfg.out / "eval" / name, cfg.out / "eval" / name / "eval.json", name,
+                     str(policy_dir), ckpt.memory_stride)
+        timings[f"eval_{name}_s"] = time.perf_counter() - t0
+        d = result.to_dict()
+        evals[name] = {"success": d["success"], "trials": d["trials"], "successes": d["successes"],
+                       "checkpoint": str(policy_dir)}
+        rows.append({"policy": name, **d})
+        traces[name] = result.gate_trace
+    table = markdown_table(rows)
+    plot_success(evals, cfg.out / "success.png", f"{cfg.task}-{cfg.variant}")
+    plot_gate_trace(traces, cfg.out / "gate_trace.png", title=f"mean gate per step, {cfg.task}-{cfg.variant}")
+    out = {"task": cfg.task, "variant": cfg.variant, "policies": evals,
+           "memory_gain": evals["prism"]["success"] - evals["prism-nomem"]["success"],
+           "episodes": cfg.episodes, "eval_seeds": list(cfg.eval_seeds), "encoder_id": cfg.encoder_id,
+           "smoke": cfg.smoke, "timings_s": timings, "total_s": sum(timings.values()),
+           "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}}
+    print("\n" + table)
+    print(f"memory gain (prism - prism-nomem): {out['memory_gain']:+.2f}   total {out['total_s'] / 60:.1f} min")
+    return out
+
+
+def plot_success(evals: dict, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(evals)
+    vals = [evals[n]["success"] for n in names]
+    fig, ax = plt.subplots(figsize=(4.2, 3.2))
+    bars = ax.bar(names, vals, color=["#3b7dd8", "#999999"][: len(names)])
+    for b, n in zip(bars, names):
+        ax.text(b.get_x() + b.get_width() / 2, b.get_height() + 0.02,
+                f"{evals[n]['successes']}/{evals[n]['trials']}", ha="center", fontsize=9)
+    ax.set_ylim(0, 1.1)
+    ax.set_ylabel("closed-loop success")
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default=DEFAULT_TASK, help=f"lite ReMemBench task (default {DEFAULT_TASK})")
+    p.add_argument("--episodes", type=int, help="demonstrations to collect (default 40; --smoke: 3)")
+    p.add_argument("--trials", type=int, help="closed-loop trials per policy (default 20; --smoke: 2)")
+    p.add_argument("--workers", type=int, default=2, help="collection processes")
+    p.add_argument("--out", type=Path, default=Path("outputs/quickstart"), help="output folder")
+    p.add_argument("--json", type=Path, help="result file (default: <out>/result.json)")
+    p.add_argument("--smoke", action="store_true", help="toy sizes: the whole path in a few minutes")
+    p.add_argument("overrides", nargs="*", help="training overrides for both policies, e.g. train.max_steps=300")
+
+
+def run(args: argparse.Namespace) -> int:
+    kw = dict(task=args.task, workers=args.workers, out=args.out)
+    if args.episodes:
+        kw["episodes"] = args.episodes
+    if args.trials:
+        kw["eval_trials"] = args.trials
+    cfg = QuickstartConfig.smoke_test(**kw) if args.smoke else QuickstartConfig(**kw)
+    cfg.train_overrides = [*cfg.train_overrides, *args.overrides]
+    result = run_quickstart(cfg)
+    path = args.json or cfg.out / "result.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2))
+    print(f"wrote {path}, {cfg.out / 'success.png'}, {cfg.out / 'gate_trace.png'} and videos under {cfg.out / 'eval'}")
+    return 0
