@@ -151,3 +151,14 @@ def make_lazy_expert(env, noise: float = 0.0, seed: int | None = None) -> LazyEx
 
 def make_broken_env(task: str, variant: str = "lite", **options):
     raise RuntimeError(f"simulated env construction failure for {task}")
+
+
+class ShortActionExpert(FakeExpert):
+    """Returns 7-dim actions (a fixed-base Panda's) to an 11-dim env: a wiring mistake."""
+
+    def act(self, obs, info) -> np.ndarray:
+        return np.zeros(7, np.float32)
+
+
+def make_short_action_expert(env, noise: float = 0.0, seed: int | None = None) -> ShortActionExpert:
+    return ShortActionExpert(env, noise=noise, seed=seed)

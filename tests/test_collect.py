@@ -294,6 +294,11 @@ def test_expert_that_never_succeeds_gives_up_with_a_clear_error(tmp_path):
                      expert_factory="_collect_helpers:make_lazy_expert")
 
 
+def test_expert_action_of_the_wrong_shape_is_named(tmp_path):
+    with pytest.raises(CollectionError, match=r"action of shape \(7,\); the Fake env expects \(11,\)"):
+        fake_collect(tmp_path / "d.hdf5", 1, expert_factory="_collect_helpers:make_short_action_expert")
+
+
 def test_worker_failure_is_reported_with_its_cause(tmp_path):
     with pytest.raises(CollectionError, match="simulated env construction failure"):
         fake_collect(tmp_path / "d.hdf5", 4, workers=2, env_factory="_collect_helpers:make_broken_env")

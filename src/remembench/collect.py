@@ -171,6 +171,7 @@ class EpisodeRunner:
         self.make_expert = _resolve(cfg.expert_factory) if cfg.expert_factory else _default_expert_factory
         self.env = make_env(cfg.task, cfg.variant, **cfg.env_options())
         self.env_args = _jsonable_env_args(self.env, cfg)
+        self.action_shape = tuple(self.env.action_space.shape)
         self.failed_attempts = 0
 
     def close(self) -> None:
@@ -193,6 +194,9 @@ class EpisodeRunner:
             for k in keys:
                 frames[k].append(np.asarray(obs[k]))
             action = np.asarray(expert.act(obs, info), dtype=np.float32)
+            if action.shape != self.action_shape:
+                raise CollectionError(f"the expert returned an action of shape {action.shape}; the "
+                                      f"{self.cfg.task} env expects {self.action_shape}")
             actions.append(action)
             obs, reward, terminated, truncated, info = env.step(action)
             rewards.append(float(reward))
@@ -590,6 +594,10 @@ def run(args: argparse.Namespace) -> int:
     except CollectionError as e:
         print(f"remembench collect: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"remembench collect: interrupted; finished episodes are kept, rerun the same command "
+              f"to resume", file=sys.stderr)
+        return 130
     if not args.quiet:
         print(f"{args.episodes} demos of {args.task}-{args.variant} in {out} "
               f"({time.perf_counter() - t0:.1f} s)")
