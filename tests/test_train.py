@@ -490,3 +490,54 @@ def test_throughput_benchmark_quick_writes_json(tmp_path):
     # every step of every window is supervised: 2 windows x n steps per optimizer step
     assert all(r["timesteps_per_s"] == pytest.approx(r["steps_per_s"] * 2 * n) for (_, n), r in rows.items())
     torch.set_num_threads(1)
+
+
+def _write_tiny_demos(path: Path, lengths=(14, 11, 9), image_size: int = 8) -> Path:
+    """A robomimic-layout file: 2 cameras, 2 proprio keys, actions that follow the proprio."""
+    import h5py
+
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_args"] = json.dumps({"env_name": "Tiny", "type": 1, "env_kwargs": {}})
+        data.attrs["total"] = int(sum(lengths))
+        for d, n in enumerate(lengths):
+            g = data.create_group(f"demo_{d}")
+            g.attrs["num_samples"] = n
+            g.attrs["model_file"] = "<mujoco/>"
+            g.attrs["ep_meta"] = json.dumps({"lang": f"put item {d % 2} away"})
+            pos = rng.normal(size=(n, 3)).astype(np.float32)
+            g.create_dataset("actions", data=np.concatenate([pos[:, :2], np.full((n, 1), d, np.float32)], 1))
+            g.create_dataset("states", data=np.zeros((n, 4)))
+            obs = g.create_group("obs")
+            obs.create_dataset("robot0_eef_pos", data=pos)
+            obs.create_dataset("robot0_gripper_qpos", data=rng.normal(size=(n, 2)).astype(np.float32))
+            for cam in ("robot0_agentview_center", "robot0_eye_in_hand"):
+                obs.create_dataset(f"{cam}_image", data=rng.integers(0, 255, (n, image_size, image_size, 3),
+                                                                     dtype=np.uint8))
+    return path
+
+
+def test_trains_on_a_tiny_hdf5_file_through_history_dataset(tmp_path):
+    pytest.importorskip("prism.data.sampler")
+    demos = _write_tiny_demos(tmp_path / "demos.hdf5")
+    cfg = RunConfig.from_dict({
+        "name": "hdf5", "output_dir": str(tmp_path / "runs"),
+        "model": {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32,
+                  "memory_steps": 4},
+        "data": {"path": str(demos), "encoder_id": "patch4", "memory_stride": 2, "chunk_size": 3, "text_dim": 32},
+        "train": {"max_steps": 4, "batch_size": 4, "warmup_steps": 1, "checkpoint_every": 2, "progress": False,
+                  "tensorboard": False, "device": "cpu", "augment": {"proprio_noise_std": 0.005}}})
+    policy_dir = train(cfg)
+    policy = prism.load_policy(policy_dir)
+    c = policy.config
+    assert (c.state_dim, c.action_dim, c.tokens_per_camera, c.chunk_size, c.text_dim) == (5, 3, 4, 3, 32)
+    assert list(c.cameras) == ["robot0_agentview_center", "robot0_eye_in_hand"]
+    from prism.data.observation_adapter import ObservationAdapter
+
+    adapter = ObservationAdapter.load(policy_dir)
+    assert adapter.encoder_id == "patch4" and adapter.state_keys == ["robot0_eef_pos", "robot0_gripper_qpos"]
+    # pixels without a vision encoder: refused before any step, with the fix in the message
+    with pytest.raises(ConfigError, match="data.encoder_id"):
+        Trainer(RunConfig.from_dict({**cfg.to_dict(), "name": "pixels",
+                                     "data": {**cfg.to_dict()["data"], "encoder_id": None}}))

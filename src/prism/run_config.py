@@ -124,6 +124,8 @@ class DataConfig:
     in_memory: bool = False
     window_stride: int = 1
     num_workers: int = 0
+    cache_dir: str | None = None      # feature-cache folder (default: beside the dataset)
+    rebuild_cache: bool = False       # rebuild a stale feature cache instead of failing
 
     def __post_init__(self) -> None:
         _check(isinstance(self.path, str), f"data.path must be a string, got {self.path!r}")
@@ -140,7 +142,10 @@ class DataConfig:
         return dict(encoder_id=self.encoder_id, memory_steps=memory_steps, memory_stride=self.memory_stride,
                     chunk_size=chunk_size, state_keys=None if self.state_keys is None else list(self.state_keys),
                     cameras=None if self.cameras is None else list(self.cameras), text_dim=text_dim,
-                    in_memory=self.in_memory, window_stride=self.window_stride)
+                    in_memory=self.in_memory, window_stride=self.window_stride,
+                    # only when set, so a custom dataset needs just the interface's arguments
+                    **({"cache_dir": self.cache_dir} if self.cache_dir is not None else {}),
+                    **({"rebuild_cache": True} if self.rebuild_cache else {}))
 
 
 @dataclass

@@ -53,7 +53,7 @@ RESUMABLE_CHANGES = ("output_dir", "data.num_workers", "train.log_every", "train
                      "train.keep_checkpoints", "train.tensorboard", "train.progress", "train.device",
                      "train.threads")
 # What the dataset must say about the observation layout (HistoryDataset.policy_overrides()).
-DATA_LAYOUT_KEYS = ("state_dim", "action_dim", "cameras", "tokens_per_camera", "feature_dim")
+DATA_LAYOUT_KEYS = ("state_dim", "action_dim", "cameras", "tokens_per_camera", "feature_dim", "image_size")
 
 
 # ---------------------------------------------------------------------- data --------------
@@ -144,6 +144,19 @@ def data_layout(dataset, chunk_size: int) -> dict[str, Any]:
     return layout
 
 
+def check_visual_inputs(layout: Mapping[str, Any], vision_encoder: str | None) -> None:
+    """Cached features need a policy without a vision encoder; pixels need one. Fail before training."""
+    if not layout.get("cameras"):
+        return
+    features = "tokens_per_camera" in layout
+    if features and vision_encoder is not None:
+        raise ConfigError(f"the data yields cached features (data.encoder_id is set) but model.vision_encoder="
+                          f"{vision_encoder!r} expects pixels; drop model.vision_encoder or set data.encoder_id=null")
+    if not features and vision_encoder is None:
+        raise ConfigError("the data yields images (data.encoder_id is null) but the policy reads cached features; "
+                          "set data.encoder_id (e.g. patch16) or model.vision_encoder=cnn")
+
+
 def layout_mismatch(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
     out = []
     for key in LAYOUT_FIELDS:
@@ -203,6 +216,8 @@ class Trainer:
                               + " (remove these model fields; they are read from the dataset)")
         self.policy_kwargs = {**layout, "memory_steps": self.memory_steps, "chunk_size": chunk, "text_dim": text_dim}
         self.adapter = observation_adapter_settings(self.dataset)
+        policy_cfg = cfg.model.policy_config(**{**self.policy_kwargs})
+        check_visual_inputs(layout, policy_cfg.vision_encoder)
 
         torch.manual_seed(cfg.seed)  # identical initial weights on every rank
         self.policy = make_policy(cfg.model.policy, **{**self.policy_kwargs, **cfg.model.overrides})
