@@ -110,7 +110,7 @@ def test_episode_seeds_are_deterministic_and_distinct():
     assert len(seeds) == 1000
     assert episode_seed(7, 3, 1) == episode_seed(7, 3, 1)
     assert episode_seed(7, 3, 1) != episode_seed(8, 3, 1)
-    assert all(0 <= s < 2**32 for s in seeds)
+    assert all(2**31 <= s < 2**32 for s in seeds), "disjoint from evaluation seeds (< 2**31)"
 
 
 def test_no_render_stores_only_low_dim_keys(tmp_path):

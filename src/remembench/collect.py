@@ -18,8 +18,9 @@ Crash safety and resume
 
 Seeds
   Episode i (0-based) tries env seeds ``episode_seed(S, i, attempt)`` for attempt = 0, 1, ...
-  until the expert succeeds: the first 32 bits of ``numpy.random.SeedSequence(S,
-  spawn_key=(i, attempt))``. A failed attempt is discarded and the next seed is tried, so demo
+  until the expert succeeds: ``2**31 + x % 2**31`` with x the first 32 bits of
+  ``numpy.random.SeedSequence(S, spawn_key=(i, attempt))``, so collection seeds never meet
+  evaluation seeds (all below 2**31). A failed attempt is discarded and the next seed is tried, so demo
   i depends only on (S, i), never on the number of workers or on interruptions. The seed and
   the attempt are recorded in ``ep_meta['seed']`` / ``ep_meta['attempt']``.
 """
@@ -63,9 +64,15 @@ class CollectionError(RuntimeError):
     """A collection that cannot proceed; the message says why and what to do."""
 
 
+# Collection seeds live in [2**31, 2**32): disjoint from every evaluation seed below 2**31
+# (prism.evaluate uses 1_000_000 + 10_000*s + i), so no test episode is a training episode.
+COLLECTION_SEED_BASE = 2**31
+
+
 def episode_seed(seed: int, index: int, attempt: int) -> int:
     """Env/expert seed of attempt ``attempt`` at episode ``index`` of a collection seeded ``seed``."""
-    return int(np.random.SeedSequence(seed, spawn_key=(index, attempt)).generate_state(1, np.uint32)[0])
+    bits = int(np.random.SeedSequence(seed, spawn_key=(index, attempt)).generate_state(1, np.uint32)[0])
+    return COLLECTION_SEED_BASE + bits % COLLECTION_SEED_BASE
 
 
 @dataclass
