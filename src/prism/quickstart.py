@@ -21,14 +21,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import yaml
-
 DEFAULT_TASK = "WashAndReturnToContainer"
 POLICIES = ("prism", "prism-nomem")
-
-
-def _configs_dir() -> Path:
-    return Path(__file__).resolve().parents[2] / "configs"
 
 
 @dataclass
@@ -65,66 +59,37 @@ class QuickstartConfig:
         return cls(**base)
 
 
-def _stage(msg: str) -> float:
+def _stage(msg: str) -> None:
     print(f"\n== {msg}", flush=True)
-    return time.perf_counter()
 
 
 def run_quickstart(cfg: QuickstartConfig) -> dict:
     import remembench
-    from remembench.collect import collect
 
-    from .data.features import build_feature_cache
-    from .evaluate import Checkpoint, write_report
     from .evaluation.report import markdown_table, plot_gate_trace
-    from .evaluation.runner import RolloutConfig
-    from .evaluate import evaluate_checkpoint
-    from .run_config import RunConfig
-    from .train import train
+    from .pipeline import prepare_data, train_and_evaluate
 
     if cfg.task not in remembench.available_tasks():
         raise ValueError(f"unknown task {cfg.task!r}; available: {', '.join(remembench.available_tasks())}")
-    timings: dict[str, float] = {}
     cfg.out.mkdir(parents=True, exist_ok=True)
-
-    t0 = _stage(f"1/4 collect {cfg.episodes} expert demonstrations of {cfg.task}-{cfg.variant}")
-    dataset = cfg.out / "data" / f"{cfg.task}-{cfg.variant}.hdf5"
-    collect(cfg.task, cfg.episodes, dataset, workers=cfg.workers, seed=cfg.collect_seed, variant=cfg.variant)
-    timings["collect_s"] = time.perf_counter() - t0
-
-    t0 = _stage(f"2/4 encode every frame with the frozen encoder {cfg.encoder_id!r}")
-    build_feature_cache(dataset, cfg.encoder_id)
-    timings["features_s"] = time.perf_counter() - t0
-
-    recipe = _configs_dir() / cfg.recipe
-    if not recipe.exists():
-        raise FileNotFoundError(f"training recipe {recipe} not found (run from a clone of the repository)")
+    _stage(f"collect {cfg.episodes} expert demonstrations of {cfg.task}-{cfg.variant}, encode their frames "
+           f"with {cfg.encoder_id!r}")
+    t0 = time.perf_counter()
+    dataset = prepare_data(cfg.task, cfg.variant, cfg.episodes, cfg.out / "data", workers=cfg.workers,
+                           seed=cfg.collect_seed, encoder_id=cfg.encoder_id)
+    timings = {"data_s": time.perf_counter() - t0}
     rows, evals, traces = [], {}, {}
     for name in POLICIES:
-        t0 = _stage(f"3/4 train {name}")
-        overrides = [f"name={name}", f"output_dir={cfg.out / 'runs'}", f"model.policy={name}",
-                     f"data.path={dataset}", f"data.encoder_id={cfg.encoder_id}", *cfg.train_overrides]
-        if name == "prism-nomem":
-            overrides.append("model.memory_steps=1")
-        run_cfg = RunConfig.load(recipe, overrides)
-        policy_dir = train(run_cfg)
-        timings[f"train_{name}_s"] = time.perf_counter() - t0
-
-        t0 = _stage(f"4/4 evaluate {name}: {cfg.eval_trials * len(cfg.eval_seeds)} closed-loop trials")
-        ckpt = Checkpoint.load(policy_dir)
-        ckpt.check_task(cfg.task)
-        ckpt.check_layout(cfg.task, cfg.variant, 128)
-        rcfg = RolloutConfig(task=cfg.task, variant=cfg.variant, trials=cfg.eval_trials, seeds=cfg.eval_seeds,
-                             num_envs=cfg.num_envs, video_trials=cfg.videos)
-        result = evaluate_checkpoint(ckpt, rcfg)
-        write_report([result], cfg.out / "eval" / name, cfg.out / "eval" / name / "eval.json", name,
-                     str(policy_dir), ckpt.memory_stride)
-        timings[f"eval_{name}_s"] = time.perf_counter() - t0
-        d = result.to_dict()
-        evals[name] = {"success": d["success"], "trials": d["trials"], "successes": d["successes"],
-                       "checkpoint": str(policy_dir)}
-        rows.append({"policy": name, **d})
-        traces[name] = result.gate_trace
+        _stage(f"train {name}, then evaluate it: {cfg.eval_trials * len(cfg.eval_seeds)} closed-loop trials")
+        r = train_and_evaluate(name, cfg.task, cfg.variant, dataset, cfg.out / "runs", name, recipe=cfg.recipe,
+                               overrides=cfg.train_overrides, encoder_id=cfg.encoder_id, trials=cfg.eval_trials,
+                               eval_seeds=cfg.eval_seeds, num_envs=cfg.num_envs, videos=cfg.videos,
+                               eval_dir=cfg.out / "eval" / name)
+        timings[f"train_{name}_s"], timings[f"eval_{name}_s"] = r.seconds_train, r.seconds_eval
+        evals[name] = {"success": r.result["success"], "trials": r.result["trials"],
+                       "successes": r.result["successes"], "checkpoint": str(r.policy_dir)}
+        rows.append({"policy": name, **r.result})
+        traces[name] = r.result.get("gate_trace", [])
     table = markdown_table(rows)
     plot_success(evals, cfg.out / "success.png", f"{cfg.task}-{cfg.variant}")
     plot_gate_trace(traces, cfg.out / "gate_trace.png", title=f"mean gate per step, {cfg.task}-{cfg.variant}")

@@ -1,0 +1,167 @@
+"""Experiments: a grid of tasks x policies x training seeds, and a memory-scaling study.
+
+    prism experiment grid --tasks CookMeat WashAndReturnToContainer --policies prism prism-nomem lstm \\
+        --seeds 0 1 --episodes 50 --trials 20 --out outputs/grid
+    prism experiment scaling --task CookMeat --n 1 2 4 8 16 32 --out outputs/scaling
+
+Every cell goes through the same pipeline (collect -> feature cache -> train -> closed-loop
+eval; see prism.pipeline), so cells differ only in what the grid varies. Each cell resumes.
+Outputs: ``results.json`` (every cell with trial counts), ``table.md`` (policy x category, the
+paper's layout, pooled over tasks and seeds) and, for scaling, ``scaling.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from .evaluation.report import write_json
+
+
+def _cell_row(r, seed: int, extra: dict | None = None) -> dict:
+    return {"policy": r.policy, "task": r.task, "seed": seed, "success": r.result["success"],
+            "successes": r.result["successes"], "trials": r.result["trials"], "checkpoint": str(r.policy_dir),
+            "seconds_train": r.seconds_train, "seconds_eval": r.seconds_eval, **(extra or {})}
+
+
+def category_rows(cells: list[dict]) -> dict[str, dict[str, dict]]:
+    """policy -> category -> pooled {successes, trials, success}; plus an 'average' over categories."""
+    from .evaluate import task_category
+
+    table: dict[str, dict[str, dict]] = {}
+    for c in cells:
+        cat = task_category(c["task"])
+        d = table.setdefault(c["policy"], {}).setdefault(cat, {"successes": 0, "trials": 0})
+        d["successes"] += c["successes"]
+        d["trials"] += c["trials"]
+    for cats in table.values():
+        for d in cats.values():
+            d["success"] = d["successes"] / d["trials"] if d["trials"] else float("nan")
+        vals = [d["success"] for d in cats.values()]
+        cats["average"] = {"success": sum(vals) / len(vals), "trials": sum(d["trials"] for d in cats.values())}
+    return table
+
+
+def category_markdown(table: dict[str, dict[str, dict]]) -> str:
+    cats = sorted({c for row in table.values() for c in row if c != "average"})
+    lines = ["| policy | " + " | ".join(cats) + " | average |", "|---" * (len(cats) + 2) + "|"]
+    for policy, row in table.items():
+        cells = [f"{row[c]['success']:.2f} ({row[c]['successes']}/{row[c]['trials']})" if c in row else "–" for c in cats]
+        lines.append(f"| {policy} | " + " | ".join(cells) + f" | {row['average']['success']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path, *, episodes: int, trials: int,
+             eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
+             recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch16") -> dict:
+    from .pipeline import prepare_data, train_and_evaluate
+
+    cells = []
+    for task in tasks:
+        dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id)
+        for policy in policies:
+            for seed in seeds:
+                name = f"{task}-{variant}-{policy}-seed{seed}"
+                r = train_and_evaluate(policy, task, variant, dataset, out / "runs", name, recipe=recipe,
+                                       overrides=list(overrides), encoder_id=encoder_id, seed=seed, trials=trials,
+                                       eval_seeds=eval_seeds, num_envs=num_envs, videos=1)
+                cells.append(_cell_row(r, seed))
+                print(f"{name}: success {r.result['success']:.2f} ({r.result['successes']}/{r.result['trials']})")
+                write_json(out / "results.json", {"cells": cells})
+    table = category_rows(cells)
+    md = category_markdown(table)
+    (out / "table.md").write_text(md)
+    data = {"cells": cells, "categories": table, "markdown": md, "tasks": tasks, "policies": policies,
+            "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
+            "variant": variant, "recipe": recipe, "overrides": list(overrides)}
+    write_json(out / "results.json", data)
+    print(md)
+    return data
+
+
+def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism", seeds: list[int] = (0,),
+                episodes: int, trials: int, eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2,
+                num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
+                encoder_id: str = "patch16") -> dict:
+    from .pipeline import prepare_data, train_and_evaluate
+
+    dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id)
+    cells = []
+    for n in memory:
+        for seed in seeds:
+            name = f"{task}-{variant}-{policy}-n{n}-seed{seed}"
+            over = [*overrides, f"model.memory_steps={n}"]
+            r = train_and_evaluate(policy, task, variant, dataset,
+                                   out / "runs", name, recipe=recipe, overrides=over, encoder_id=encoder_id,
+                                   seed=seed, trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=0)
+            cells.append(_cell_row(r, seed, {"n": n}))
+            print(f"n={n} seed={seed}: success {r.result['success']:.2f}")
+            write_json(out / "results.json", {"cells": cells})
+    data = {"task": task, "variant": variant, "policy": policy, "cells": cells, "memory_steps": memory,
+            "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials}
+    write_json(out / "results.json", data)
+    plot_scaling(cells, out / "scaling.png", f"{policy} on {task}-{variant}")
+    return data
+
+
+def plot_scaling(cells: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ns = sorted({c["n"] for c in cells})
+    means, errs = [], []
+    for n in ns:
+        s = [c["success"] for c in cells if c["n"] == n]
+        m = sum(s) / len(s)
+        means.append(m)
+        errs.append(math.sqrt(sum((x - m) ** 2 for x in s) / len(s)) if len(s) > 1 else 0.0)
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.errorbar(ns, means, yerr=errs, marker="o", capsize=3)
+    ax.set_xscale("log", base=2)
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlabel("memory n (memory steps)")
+    ax.set_ylabel("closed-loop success")
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds")
+    common.add_argument("--eval-seeds", type=int, nargs="+", default=[0], help="evaluation seeds")
+    common.add_argument("--episodes", type=int, default=50, help="demonstrations per task")
+    common.add_argument("--trials", type=int, default=20, help="closed-loop trials per eval seed")
+    common.add_argument("--variant", default="lite", choices=["lite", "full"])
+    common.add_argument("--workers", type=int, default=2)
+    common.add_argument("--num-envs", type=int, default=2)
+    common.add_argument("--recipe", default="quickstart.yaml", help="training config (file or name in configs/)")
+    common.add_argument("--encoder", default="patch16", help="frozen encoder id for the feature cache")
+    common.add_argument("--out", type=Path, required=True)
+    common.add_argument("overrides", nargs="*", help="training overrides for every cell, e.g. train.max_steps=300")
+    g = sub.add_parser("grid", parents=[common], help="tasks x policies x seeds, category table")
+    g.add_argument("--tasks", nargs="+", required=True)
+    g.add_argument("--policies", nargs="+", default=["prism", "prism-nomem"])
+    s = sub.add_parser("scaling", parents=[common], help="success vs memory n for one task")
+    s.add_argument("--task", required=True)
+    s.add_argument("--policy", default="prism")
+    s.add_argument("--n", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32])
+
+
+def run(args: argparse.Namespace) -> int:
+    common = dict(episodes=args.episodes, trials=args.trials, eval_seeds=tuple(args.eval_seeds), variant=args.variant,
+                  workers=args.workers, num_envs=args.num_envs, recipe=args.recipe, overrides=args.overrides,
+                  encoder_id=args.encoder)
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.experiment == "grid":
+        run_grid(args.tasks, args.policies, args.seeds, args.out, **common)
+    else:
+        run_scaling(args.task, args.n, args.out, policy=args.policy, seeds=args.seeds, **common)
+    print(f"wrote {args.out / 'results.json'}")
+    return 0
