@@ -83,6 +83,7 @@ class SyntheticHistoryDataset(Dataset):
         pad[: int(i) % 3 if self.t > 2 else 0] = True                           # start padding
         item["observation.state_is_pad"] = pad
         item["action_is_pad"] = pad[:, None].expand(self.t, self.h).clone()
+        item["observation.object_coords"] = torch.rand(self.t, 4, 2, generator=g)  # for sam2act; others ignore it
         return item
 
 
@@ -286,15 +287,23 @@ def test_train_writes_the_run_folder_and_learns(tmp_path):
     assert all(torch.equal(before[k], after[k]) for k in before)
 
 
-def test_every_registered_architecture_goes_through_the_same_trainer(tmp_path):
-    for name in ("prism", "full", "prism-nomem", "lstm"):
-        if name not in prism.available_policies():
-            continue
-        model = {"policy": name, "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32, "text_dim": 16}
-        cfg = tiny_config(tmp_path, name=name, model=model,
-                          data={"memory_steps": 4}, train={"max_steps": 2, "checkpoint_every": 2})
-        policy = prism.load_policy(train(cfg))
-        assert policy.name == name
+@pytest.mark.parametrize("name", prism.available_policies())
+def test_every_registered_architecture_goes_through_the_same_trainer(tmp_path, name):
+    model = {"policy": name, "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32, "text_dim": 16}
+    cfg = tiny_config(tmp_path, name=name, model=model,
+                      data={"memory_steps": 4}, train={"max_steps": 2, "checkpoint_every": 2})
+    policy_dir = train(cfg)
+    policy = prism.load_policy(policy_dir)
+    assert policy.name == name
+    first = _weights(ckpt.latest_checkpoint(cfg.run_dir / "checkpoints") / "policy")
+    torch.manual_seed(cfg.seed)  # the trainer's initial weights
+    fresh = prism.make_policy(name, **{k: v for k, v in model.items() if k != "policy"}, state_dim=5, action_dim=3,
+                              cameras=("cam0",), tokens_per_camera=2, feature_dim=8, chunk_size=4,
+                              memory_steps=policy.config.memory_steps)
+    assert policy.config == fresh.config
+    params = {k for k, _ in fresh.named_parameters()}
+    changed = [k for k, v in fresh.state_dict().items() if k in params and not torch.equal(first[k], v)]
+    assert len(changed) > len(params) // 2, f"only {len(changed)}/{len(params)} parameters were trained"
 
 
 def test_grad_accumulation_matches_one_big_batch(tmp_path):
