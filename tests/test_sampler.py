@@ -269,6 +269,15 @@ def test_adapter_is_bit_identical_for_a_parameter_free_encoder(demos):
         assert torch.equal(out[f"observation.features.{cam}"][0], item[f"observation.features.{cam}"][-1])
 
 
+def test_adapter_refuses_a_different_text_encoder(demos, tmp_path):
+    adapter = _ds(demos, encoder_id="patch16").observation_adapter()
+    assert adapter.text_encoder == "hash-32" and adapter.text_dim == 32
+    settings = adapter.to_dict()
+    settings["text_encoder"] = "minilm-l6-v2"
+    with pytest.raises(RuntimeError, match="trained with instruction embeddings 'minilm-l6-v2' but this process uses"):
+        ObservationAdapter.from_dict(settings)(_env_obs(demos, "demo_0", 1))
+
+
 def test_adapter_without_encoder_gives_images_and_names_missing_keys(demos):
     adapter = _ds(demos).observation_adapter()
     assert adapter.encoder_id is None

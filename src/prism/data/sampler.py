@@ -303,7 +303,8 @@ class HistoryDataset(Dataset):
     def observation_adapter(self) -> ObservationAdapter:
         """The adapter that turns live env observations into this dataset's per-step inputs."""
         return ObservationAdapter(state_keys=list(self.state_keys), cameras=list(self.cameras),
-                                  encoder_id=self.encoder_id if self.cameras else None)
+                                  encoder_id=self.encoder_id if self.cameras else None,
+                                  text_encoder=self.text_encoder, text_dim=self.text_dim)
 
     def __repr__(self) -> str:
         return (f"HistoryDataset({self.path.name}: {len(self.demo_keys)} demos, {len(self)} windows, "
