@@ -162,3 +162,9 @@ class ShortActionExpert(FakeExpert):
 
 def make_short_action_expert(env, noise: float = 0.0, seed: int | None = None) -> ShortActionExpert:
     return ShortActionExpert(env, noise=noise, seed=seed)
+
+
+def make_growing_camera_env(task: str, variant: str = "lite", **options) -> FakeMemoryEnv:
+    """Camera size set by FAKE_ENV_CAMERA (read per construction): an env inconsistent between runs."""
+    options["camera_size"] = int(os.environ.get("FAKE_ENV_CAMERA", "8"))
+    return FakeMemoryEnv(task, variant, **options)

@@ -299,6 +299,18 @@ def test_expert_action_of_the_wrong_shape_is_named(tmp_path):
         fake_collect(tmp_path / "d.hdf5", 1, expert_factory="_collect_helpers:make_short_action_expert")
 
 
+def test_episodes_with_different_observation_shapes_are_not_merged(tmp_path, monkeypatch):
+    out = tmp_path / "d.hdf5"
+    kw = dict(env_factory="_collect_helpers:make_growing_camera_env")
+    monkeypatch.setenv("FAKE_ENV_CAMERA", "8")
+    fake_collect(out, 2, **kw)
+    monkeypatch.setenv("FAKE_ENV_CAMERA", "12")  # the env changed between runs
+    with pytest.raises(CollectionError, match=r"episode 2 .* key 'obs/robot0_agentview_center_image'"):
+        fake_collect(out, 3, **kw)
+    with DemoFile(out) as f:
+        assert len(f.demo_keys) == 2, "the consistent file is kept"
+
+
 def test_worker_failure_is_reported_with_its_cause(tmp_path):
     with pytest.raises(CollectionError, match="simulated env construction failure"):
         fake_collect(tmp_path / "d.hdf5", 4, workers=2, env_factory="_collect_helpers:make_broken_env")

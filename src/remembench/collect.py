@@ -375,6 +375,33 @@ def _check_settings(found: dict, cfg: CollectConfig, where: Path) -> None:
                               f"same settings to resume, or choose another --out")
 
 
+def _demo_layout(path: Path, demo: str) -> dict[str, tuple]:
+    with h5py.File(path, "r") as f:
+        g = f["data"][demo]
+        layout = {"actions": g["actions"].shape[1:]}
+        layout.update({f"obs/{k}": (g["obs"][k].shape[1:], g["obs"][k].dtype.str) for k in g["obs"]})
+    return layout
+
+
+def _check_consistent_layout(sources: list[tuple[Path, str]]) -> None:
+    """Every episode must have the same keys and per-step shapes (metadata only: cheap).
+
+    An env whose observation keys or image size change between episodes would otherwise
+    produce a file that training rejects much later."""
+    reference = _demo_layout(*sources[0])
+    for i, (path, demo) in enumerate(sources[1:], start=1):
+        layout = _demo_layout(path, demo)
+        if layout != reference:
+            keys = sorted(set(layout) ^ set(reference)) or sorted(
+                k for k in layout if layout[k] != reference[k])
+            key = keys[0]
+            raise CollectionError(
+                f"episode {i} ({path}) does not match episode 0 in key {key!r}: "
+                f"{layout.get(key, 'missing')} vs {reference.get(key, 'missing')}; the env must give "
+                f"the same observation keys and shapes in every episode (fix the env, then delete "
+                f"that part file and rerun)")
+
+
 class Collection:
     """One ``collect`` run: find what is already done, collect the rest, merge."""
 
@@ -399,6 +426,7 @@ class Collection:
                 return cfg.out
             sources = [(cfg.out, merged[i]) if i in merged else (part_path(cfg.parts_dir, i), "demo_0")
                        for i in range(cfg.episodes)]
+            _check_consistent_layout(sources)
             merge_demo_sources(cfg.out, sources, self.env_args or {}, cfg.settings())
             self._remove_merged_parts()
         return cfg.out

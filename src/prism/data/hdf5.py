@@ -95,6 +95,8 @@ class DemoFile:
         if format != "auto" and format not in FORMATS:
             raise DatasetError(f"{self.path}: unknown format {format!r}; use one of "
                                f"{', '.join(FORMATS)} or 'auto'")
+        if self.path.is_dir():
+            raise DatasetError(f"{self.path} is a folder, not an HDF5 file; pass the .hdf5 file itself")
         if not self.path.is_file():
             raise DatasetError(f"{self.path}: no such file; check the path (collect one with "
                                f"`remembench collect TASK --episodes N --out {self.path}`)")
