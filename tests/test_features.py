@@ -164,3 +164,25 @@ def test_cli_cache_dir(tmp_path, demos):
     out = tmp_path / "elsewhere"
     assert main(["cache-features", "--dataset", str(demos), "--encoder", "patch4", "--cache-dir", str(out)]) == 0
     assert (out / "patch4.h5").is_file() and not cache_path(demos, "patch4").exists()
+
+
+def test_pretrained_encoder_to_cache_to_sampler(tmp_path, capsys):
+    """prism pretrain-encoder -> prism cache-features --encoder vit-mae:<dir> -> HistoryDataset."""
+    from prism.cli import main
+    from prism.data.sampler import HistoryDataset
+
+    data = write_demo_file(tmp_path / "demos.hdf5", lengths=(8, 6), image_size=16, textured=True)
+    enc_dir = tmp_path / "mae"
+    assert main(["pretrain-encoder", "--dataset", str(data), "--out", str(enc_dir), "--steps", "3",
+                 "--batch-size", "4", "--patch-size", "4", "--dim", "16", "--depth", "1", "--heads", "2",
+                 "--num-tokens", "4", "--decoder-dim", "16", "--decoder-depth", "1", "--warmup-steps", "1"]) == 0
+    eid = f"vit-mae:{enc_dir}"
+    assert main(["cache-features", "--dataset", str(data), "--encoder", eid]) == 0
+    assert cache_path(data, eid).is_file()
+    ds = HistoryDataset(data, encoder_id=eid, memory_steps=3, memory_stride=2, chunk_size=2, text_dim=16)
+    assert (ds.tokens_per_camera, ds.feature_dim) == (4, 16)
+    item = ds[7]  # demo_0, t=7: memory steps 3, 5, 7
+    with h5py.File(data, "r") as f:
+        frames = f["data/demo_0/obs/robot0_agentview_center_image"][[3, 5, 7]]
+    want = load_frozen_encoder(eid).encode(frames).half().float()
+    torch.testing.assert_close(item["observation.features.robot0_agentview_center"], want, rtol=0, atol=2e-3)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Callable, Iterable
@@ -40,8 +41,9 @@ class StaleCacheError(RuntimeError):
     """A feature cache that was built for another encoder, dataset content, or camera set."""
 
 
-def _open_demo_file(path: str | Path):
-    from .hdf5 import DemoFile  # lazy: the reader is its own module
+def open_demo_file(path: str | Path):
+    """The dataset reader (``prism.data.hdf5.DemoFile``), imported lazily."""
+    from .hdf5 import DemoFile
 
     return DemoFile(str(path))
 
@@ -162,7 +164,7 @@ def build_feature_cache(dataset: str | Path, encoder: str | FrozenEncoder, camer
     t0 = time.time()
     frames = 0
     try:
-        with _open_demo_file(dataset) as src, h5py.File(tmp, "w") as dst:
+        with open_demo_file(dataset) as src, h5py.File(tmp, "w") as dst:
             present = dataset_cameras(src.obs_keys)
             cams = list(cameras) if cameras else present
             missing = [c for c in cams if c not in present]
@@ -209,7 +211,7 @@ def open_feature_cache(dataset: str | Path, encoder_id: str, cameras: list[str] 
     only if ``rebuild``; otherwise a stale cache raises :class:`StaleCacheError`."""
     path = cache_path(dataset, encoder_id, cache_dir)
     if dataset_hash is None:
-        with _open_demo_file(dataset) as src:
+        with open_demo_file(dataset) as src:
             dataset_hash = src.content_hash()
     problem = cache_problem(path, encoder_id, encoder_fingerprint(encoder_id), dataset_hash, cameras)
     if problem == "it does not exist":
@@ -241,12 +243,14 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    if len(args.dataset) > 1 and args.cache_dir:
+        print("prism cache-features: --cache-dir needs a single --dataset (caches are named by encoder id only)",
+              file=sys.stderr)
+        return 2
     encoder = load_frozen_encoder(args.encoder, device=args.device, batch_size=args.batch_size)
     for dataset in args.dataset:
-        if len(args.dataset) > 1 and args.cache_dir:
-            raise SystemExit("--cache-dir needs a single --dataset (caches are named by encoder id only)")
         path = cache_path(dataset, encoder.id, args.cache_dir)
-        with _open_demo_file(dataset) as src:
+        with open_demo_file(dataset) as src:
             dhash = src.content_hash()
         problem = cache_problem(path, encoder.id, encoder.fingerprint, dhash, args.cameras)
         if problem is None and not args.force:

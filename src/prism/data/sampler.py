@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .features import IMAGE_SUFFIX, FeatureCache, _open_demo_file, dataset_cameras, open_feature_cache
+from .features import IMAGE_SUFFIX, FeatureCache, open_demo_file, dataset_cameras, open_feature_cache
 from .observation_adapter import ObservationAdapter, concat_state
 from .stats import compute_stats, save_stats
 
@@ -84,7 +84,7 @@ class HistoryDataset(Dataset):
         if not self.path.is_file():
             raise FileNotFoundError(f"dataset {self.path} not found")
 
-        with _open_demo_file(self.path) as f:
+        with open_demo_file(self.path) as f:
             self.demo_keys = list(f.demo_keys)
             if not self.demo_keys:
                 raise ValueError(f"{self.path} holds no demos (data/demo_*)")
@@ -171,7 +171,7 @@ class HistoryDataset(Dataset):
                     out[(i, cam)] = self._cache.features(d, cam)
             self._cache.close()
         elif self.cameras:
-            with _open_demo_file(self.path) as f:
+            with open_demo_file(self.path) as f:
                 for i, d in enumerate(self.demo_keys):
                     for cam in self.cameras:
                         out[(i, cam)] = np.asarray(f.obs(d, cam + IMAGE_SUFFIX))
@@ -183,7 +183,7 @@ class HistoryDataset(Dataset):
         if self._cache is not None:
             return self._cache.features(self.demo_keys[demo_i], cam, index)
         if self._demo_file is None or self._demo_pid != os.getpid():
-            self._demo_file = _open_demo_file(self.path)  # one handle per (worker) process
+            self._demo_file = open_demo_file(self.path)  # one handle per (worker) process
             self._demo_pid = os.getpid()
         return np.asarray(self._demo_file.obs(self.demo_keys[demo_i], cam + IMAGE_SUFFIX, index))
 
