@@ -186,3 +186,12 @@ def test_pretrained_encoder_to_cache_to_sampler(tmp_path, capsys):
         frames = f["data/demo_0/obs/robot0_agentview_center_image"][[3, 5, 7]]
     want = load_frozen_encoder(eid).encode(frames).half().float()
     torch.testing.assert_close(item["observation.features.robot0_agentview_center"], want, rtol=0, atol=2e-3)
+
+
+def test_changed_builtin_encoder_code_makes_the_cache_stale(demos, monkeypatch):
+    from prism.encoders import frozen
+
+    open_feature_cache(demos, "cnn-random", log=None)
+    monkeypatch.setattr(frozen, "BUILTIN_CODE_VERSION", frozen.BUILTIN_CODE_VERSION + 1)
+    with pytest.raises(StaleCacheError, match="encoder's weights changed"):
+        open_feature_cache(demos, "cnn-random", log=None)

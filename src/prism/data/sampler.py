@@ -256,7 +256,7 @@ class HistoryDataset(Dataset):
             "observation.timestep": torch.from_numpy(timestep.astype(np.int64)),
             "observation.previous_action": torch.from_numpy(previous_action),
             "observation.previous_action_is_pad": torch.tensor(previous_pad),
-            "task": self._task_embeddings[self._demo_task[d]],
+            "task": self._task_embeddings[int(self._demo_task[d])].clone(),
         }
         rows = slice(int(real[0]), t + 1, s)
         for cam in self.cameras:

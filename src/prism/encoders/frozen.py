@@ -18,8 +18,9 @@
     with ``weights_only=True``, or ``.safetensors``); ImageNet normalisation, the layer4 map
     average-pooled to a 4x4 grid -> K = 16 tokens of D = 512.
 
-Every encoder has a ``fingerprint``: the id plus a hash of its weights file, so a feature cache
-built before the weights changed is detected as stale even when the id is the same.
+Every encoder has a ``fingerprint``: the id plus a hash of its weights file (built-in encoders:
+a code version), so a feature cache built before the weights changed is detected as stale even
+when the id is the same.
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ from .grid import token_grid
 from .weights import WeightsError, file_sha256, load_into, load_state_dict_file
 
 ENCODER_KINDS = ("patch<K>", "cnn-random[-<seed>]", "vit-mae:<folder>", "resnet18:<file>")
+# Bump when a built-in encoder's computation changes, so caches built by older code become stale.
+BUILTIN_CODE_VERSION = 1
 PATCH_POOL = 4  # pixels per patch side after pooling (D = 3 * PATCH_POOL**2)
 
 
@@ -164,7 +167,7 @@ def encoder_fingerprint(encoder_id: str) -> str:
         if not Path(arg).expanduser().is_file():
             raise EncoderIdError(f"encoder id {encoder_id!r}: weights file {arg} not found")
         return f"{encoder_id}#{file_sha256(Path(arg).expanduser())[:16]}"
-    return encoder_id
+    return f"{encoder_id}#code-v{BUILTIN_CODE_VERSION}"
 
 
 def sanitize_encoder_id(encoder_id: str) -> str:
@@ -181,7 +184,7 @@ def load_frozen_encoder(encoder_id: str, device: str | torch.device = "cpu", bat
     kw = dict(device=device, batch_size=batch_size)
     m = re.fullmatch(r"patch(\d+)", encoder_id)
     if m:
-        return PatchPoolEncoder(encoder_id, int(m.group(1)), **kw).to(device)
+        return PatchPoolEncoder(encoder_id, int(m.group(1)), fingerprint=encoder_fingerprint(encoder_id), **kw).to(device)
     m = re.fullmatch(r"cnn-random(?:-(\d+))?", encoder_id)
     if m:
         from .cnn import CNNConfig, ConvTokenEncoder
@@ -189,7 +192,7 @@ def load_frozen_encoder(encoder_id: str, device: str | torch.device = "cpu", bat
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(m.group(1) or 0))
             module = ConvTokenEncoder(CNNConfig(num_tokens=16, feature_dim=64))
-        return ModuleEncoder(encoder_id, module, 16, 64, **kw).to(device)
+        return ModuleEncoder(encoder_id, module, 16, 64, fingerprint=encoder_fingerprint(encoder_id), **kw).to(device)
     if kind == "vit-mae":
         from .vit import ViTConfig, ViTEncoder
 
