@@ -106,7 +106,7 @@ def test_retrained_encoder_weights_make_the_cache_stale(tmp_path, demos):
     assert (cache.num_tokens, cache.feature_dim) == (4, 16)
     torch.manual_seed(1)
     save_encoder(MaskedAutoencoder(cfg, 16), folder)  # same id, new weights
-    with pytest.raises(StaleCacheError, match="encoder's weights changed"):
+    with pytest.raises(StaleCacheError, match=r"encoder \(its weights or code\) changed"):
         open_feature_cache(demos, eid, log=None)
 
 
@@ -193,5 +193,5 @@ def test_changed_builtin_encoder_code_makes_the_cache_stale(demos, monkeypatch):
 
     open_feature_cache(demos, "cnn-random", log=None)
     monkeypatch.setattr(frozen, "BUILTIN_CODE_VERSION", frozen.BUILTIN_CODE_VERSION + 1)
-    with pytest.raises(StaleCacheError, match="encoder's weights changed"):
+    with pytest.raises(StaleCacheError, match=r"encoder \(its weights or code\) changed"):
         open_feature_cache(demos, "cnn-random", log=None)
