@@ -358,3 +358,39 @@ def test_collects_two_real_lite_episodes(tmp_path):
             assert f.actions(d).shape[1] == 11
             assert f.instruction(d) and f.ep_meta(d)["memory_variable"]
             assert f.obs(d, "robot0_agentview_center_image", 0).shape == (64, 64, 3)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", _real_tasks() or ["<none registered>"])
+def test_collects_real_lite_episodes_of_every_task_with_two_workers(task, tmp_path):
+    if task == "<none registered>":
+        pytest.skip("no ReMemBench tasks are registered yet")
+    out = collect(task, 3, tmp_path / f"{task}.hdf5", workers=2, seed=1, camera_size=64, progress=False)
+    with DemoFile(out) as f:
+        f.validate()
+        assert len(f.demo_keys) == 3
+        assert all(f.ep_meta(d)["success"] and f.instruction(d) for d in f.demo_keys)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
+def test_repeated_kill_9_at_random_moments_still_ends_with_the_uninterrupted_file(tmp_path):
+    """Kills land anywhere: start-up, mid-episode, part writes, the merge."""
+    out = tmp_path / "demos.hdf5"
+    n = 8
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        proc = subprocess.Popen(cli_command(out, n, workers=2), env=subprocess_env(step_delay=0.01),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(float(rng.uniform(0.2, 2.5)))
+        if proc.poll() is not None:
+            break
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    final = subprocess.run(cli_command(out, n, workers=2), env=subprocess_env(), capture_output=True,
+                           text=True, timeout=120)
+    assert final.returncode == 0, final.stderr
+    reference = fake_collect(tmp_path / "uninterrupted.hdf5", n)
+    with DemoFile(out) as got, DemoFile(reference) as want:
+        got.validate()
+        assert got.content_hash() == want.content_hash()
