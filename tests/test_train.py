@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -359,7 +360,7 @@ def test_resume_after_sigkill_gives_the_same_weights(tmp_path):
     cfg = tiny_config(tmp_path, name="killed", model=model, train=train_section)
     cfg_file = tmp_path / "killed.yaml"
     cfg_file.write_text(cfg.to_yaml())
-    env = _subprocess_env(PRISM_TEST_DATA_DELAY="0.01")  # ~40 ms a step: room to kill mid-run
+    env = _subprocess_env(PRISM_TEST_DATA_DELAY="0.02")  # ~80 ms a step: room to kill mid-run
     proc = _train_subprocess(cfg_file, env)
     last = cfg.run_dir / "checkpoints" / "last"
     deadline = time.time() + 120
@@ -470,19 +471,26 @@ def test_torchrun_two_processes_train_like_one(tmp_path):
     """The CLI under torchrun (gloo on CPU) ends at the weights of a single-process run on the same
     global batches (no padding, no augmentation: DDP's mean of rank means is the global mean)."""
     cfg = tiny_config(tmp_path, data={"dataset": "test_train:NoPadDataset"},
-                      train={"batch_size": 8, "augment": {}, "max_steps": 6, "threads": 1})
+                      train={"batch_size": 8, "augment": {}, "max_steps": 6, "checkpoint_every": 3, "threads": 1})
     cfg_file = tmp_path / "c.yaml"
     cfg_file.write_text(cfg.to_yaml())
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone",
            "-m", "prism.train", str(cfg_file), "name=ddp"]
     out = subprocess.run(cmd, env=_subprocess_env(), capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
-    info = json.loads((cfg.run_dir.parent / "ddp" / "run_info.json").read_text())
-    assert info["world_size"] == 2
+    ddp_dir = cfg.run_dir.parent / "ddp"
+    assert json.loads((ddp_dir / "run_info.json").read_text())["world_size"] == 2
     single = _weights(train(cfg))
-    ddp = _weights(cfg.run_dir.parent / "ddp" / "policy")
+    ddp = _weights(ddp_dir / "policy")
     for k in single:
         assert torch.allclose(single[k], ddp[k], atol=2e-5), k
+    # a DDP run resumed from its middle checkpoint ends bit-exactly where it ended before
+    (ddp_dir / "checkpoints" / "last").write_text("step_3\n")
+    shutil.rmtree(ddp_dir / "policy")
+    out = subprocess.run(cmd, env=_subprocess_env(), capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and "3 steps (6/6)" in out.stdout, out.stdout + out.stderr
+    resumed = _weights(ddp_dir / "policy")
+    assert all(torch.equal(resumed[k], ddp[k]) for k in ddp)
 
 
 def test_throughput_benchmark_quick_writes_json(tmp_path):
@@ -547,6 +555,11 @@ def test_trains_on_a_tiny_hdf5_file_through_history_dataset(tmp_path):
     adapter = ObservationAdapter.load(policy_dir)
     assert adapter.encoder_id == "patch4" and adapter.state_keys == ["robot0_eef_pos", "robot0_gripper_qpos"]
     # pixels without a vision encoder: refused before any step, with the fix in the message
+    pixels = {**cfg.to_dict(), "name": "pixels", "data": {**cfg.to_dict()["data"], "encoder_id": None}}
     with pytest.raises(ConfigError, match="data.encoder_id"):
-        Trainer(RunConfig.from_dict({**cfg.to_dict(), "name": "pixels",
-                                     "data": {**cfg.to_dict()["data"], "encoder_id": None}}))
+        Trainer(RunConfig.from_dict(pixels))
+    # pixels with a trainable encoder: brightness/contrast act on the images
+    pixels["model"].update(vision_encoder="cnn", tokens_per_camera=4, feature_dim=16)
+    pixels["train"]["augment"].update(brightness=[-0.1, 0.1], contrast=[0.8, 1.2])
+    policy = prism.load_policy(train(RunConfig.from_dict(pixels)))
+    assert policy.config.vision_encoder == "cnn" and policy.config.image_size == 8
