@@ -151,7 +151,8 @@ def test_start_padding_is_invisible(name):
 
 
 @pytest.mark.parametrize("name", ALL)
-def test_streaming_state_is_bounded_unless_recurrent(name):
+def test_streaming_state_stops_growing_past_the_budget(name):
+    """Rolling caches stop at n steps, segment memories at n..n+S, recurrent states never grow."""
     p = small(name)
     sizes = {}
     for steps in (12, 24):  # both past the budget, same Transformer-XL segment phase
