@@ -290,3 +290,29 @@ def test_adapter_without_encoder_gives_images_and_names_missing_keys(demos):
         adapter(obs)
     with pytest.raises(ValueError, match="unknown keys"):
         ObservationAdapter.from_dict({"state_keys": [], "cameras": [], "bogus": 1})
+
+
+def test_full_size_window_n512_stride4(tmp_path):
+    """The paper's setting: 512 memory steps at stride 4 (about 100 s at 20 Hz) over a long episode."""
+    path = write_demo_file(tmp_path / "long.hdf5", lengths=(2100, 300), image_size=8)
+    ds = HistoryDataset(path, encoder_id="patch4", memory_steps=512, memory_stride=4, chunk_size=32, text_dim=16,
+                        window_stride=50)
+    assert [ds.window(i) for i in (0, 41, 42, 47)] == [("demo_0", 0), ("demo_0", 2050), ("demo_1", 0),
+                                                       ("demo_1", 250)]
+    item = _window(ds, "demo_0", 2050)  # memory steps 2050 - 4*511 = 6, 10, ..., 2050
+    assert not item["observation.state_is_pad"].any()
+    assert item["observation.state"][[0, 1, -1], 0].tolist() == [6, 10, 2050]
+    assert item["observation.timestep"][[0, -1]].tolist() == [1, 512]
+    assert item["observation.previous_action"][0].item() == 2 and not item["observation.previous_action_is_pad"]
+    assert item["action"][-1, :, 0].tolist() == list(range(2050, 2082))
+    feats = item["observation.features.robot0_eye_in_hand"]
+    assert feats.shape == (512, 4, 48)
+    assert decode_frame_value(feats[[0, -1], 0, 0]).tolist() == [frame_value(0, 6, 1), frame_value(0, 2050, 1)]
+    item = _window(ds, "demo_1", 250)  # 250 // 4 = 62 -> 63 real steps, 449 padded
+    pad = item["observation.state_is_pad"]
+    assert int((~pad).sum()) == 63 and pad[:449].all()
+    assert item["observation.state"][449, 0].item() == 2  # 250 - 4*62
+    assert item["action_is_pad"][-1].tolist() == [False] * 32 and item["action_is_pad"][-1].shape == (32,)
+    end = _ds(path, memory_steps=2, memory_stride=4, chunk_size=32, encoder_id="patch4")
+    last = _window(end, "demo_0", 2099)
+    assert last["action_is_pad"][-1].tolist() == [False] + [True] * 31

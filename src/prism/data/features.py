@@ -83,8 +83,8 @@ def cache_problem(path: Path, encoder_id: str, fingerprint: str, dataset_hash: s
     if a.get("encoder_id") != encoder_id:
         return f"it was built for encoder {a.get('encoder_id')!r}, not {encoder_id!r}"
     if a.get("encoder_fingerprint") != fingerprint:
-        return (f"the encoder (its weights or code) changed since it was built (fingerprint {a.get('encoder_fingerprint')!r}, "
-                f"now {fingerprint!r})")
+        return (f"the encoder (its weights or code) changed since it was built "
+                f"(fingerprint {a.get('encoder_fingerprint')!r}, now {fingerprint!r})")
     if a.get("dataset_hash") != dataset_hash:
         return (f"the dataset content changed since it was built (hash {str(a.get('dataset_hash'))[:12]}..., "
                 f"now {dataset_hash[:12]}...)")

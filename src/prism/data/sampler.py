@@ -67,7 +67,12 @@ def default_state_keys(demo_file, demo: str) -> list[str]:
 
 
 class HistoryDataset(Dataset):
-    """Windows of ``memory_steps`` memory steps (stride ``memory_stride``) with H-step chunk targets."""
+    """Windows of ``memory_steps`` memory steps (stride ``memory_stride``) with H-step chunk targets.
+
+    Beyond the documented contract: ``cache_dir`` (where the feature cache lives, default
+    ``<dataset>.features/``) and ``rebuild_cache`` (rebuild a stale cache instead of raising).
+    ``window(i)`` says where window i ends; ``text_encoder`` names the instruction embedding used.
+    """
 
     def __init__(self, path: str | Path, *, encoder_id: str | None = None, memory_steps: int,
                  memory_stride: int = 1, chunk_size: int = 32, state_keys: list[str] | None = None,
