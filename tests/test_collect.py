@@ -165,6 +165,14 @@ def test_refuses_to_overwrite_a_foreign_file(tmp_path):
         fake_collect(out, 2)
 
 
+def test_a_damaged_output_file_is_reported_not_overwritten(tmp_path):
+    out = tmp_path / "d.hdf5"
+    out.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 100)
+    with pytest.raises(CollectionError, match=r"d\.hdf5 is not a readable demonstration file .* move it away"):
+        fake_collect(out, 2)
+    assert out.read_bytes().startswith(b"\x89HDF")
+
+
 def test_interrupted_merge_keeps_the_previous_file_and_resumes(tmp_path, monkeypatch):
     out = tmp_path / "d.hdf5"
     fake_collect(out, 3)

@@ -448,9 +448,7 @@ class Collection:
             return {}
         try:
             settings, env_args, demos = _read_collection_settings(out)
-        except (OSError, KeyError, ValueError) as e:
-            if isinstance(e, CollectionError):
-                raise
+        except (OSError, KeyError, ValueError) as e:  # CollectionError (foreign file) passes through
             raise CollectionError(f"{out} is not a readable demonstration file ({e}); move it away and "
                                   f"rerun (finished episodes in {self.cfg.parts_dir} are kept)") from e
         _check_settings(settings, self.cfg, out)
@@ -471,8 +469,6 @@ class Collection:
                 continue
             try:
                 settings, env_args, _ = _read_collection_settings(p)
-            except CollectionError:
-                raise
             except (OSError, KeyError, ValueError) as e:  # cannot happen with atomic writes, but disks fail
                 print(f"remembench collect: removing unreadable part {p} ({e}); it will be recollected",
                       file=sys.stderr)
