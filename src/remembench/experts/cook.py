@@ -1,0 +1,54 @@
+"""Experts for the prospective tasks: switch a burner on, keep time, switch it off (and add food on time)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from remembench.experts.base import Expert
+from remembench.tasks.base import CONTROL_FREQ
+
+PUSH_LEAD_STEPS = 6  # the off-push takes about this many steps from the waiting pose until the flame goes out
+
+
+class CookMeatExpert(Expert):
+    """Memory: the step at which it saw the flame come on."""
+
+    def plan(self):
+        env, sk = self.env, self.skills
+        b = env.spec.params["burner"]
+        knob = env.stove.knobs[b]
+        target = env.spec.params["duration_s"] * CONTROL_FREQ
+        yield from sk.push_lever(knob.tip_pos(env.sim), direction=-1.0, lift=False)
+        # the flame is the cue: remember when it came on
+        on_at = env.on_since[b] if env.on_since[b] is not None else env.t
+        self.remember(on_at)
+        yield from self._wait_and_switch_off(knob, target)
+
+    def _wait_and_switch_off(self, knob, target_steps):
+        env, sk = self.env, self.skills
+        tip = knob.tip_pos(env.sim)
+        pivot = env.sim.data.get_body_xpos(f"{knob.name}_lever")
+        ready = tip + np.array([0, -0.05, -0.015])
+        # hop over the tipped lever to its far side and wait there, ready to push it back
+        yield from sk.move_via([sk.eef_pos() + [0, 0, 0.045], [ready[0], ready[1], tip[2] + 0.03]], tol=0.015)
+        yield from sk.move(ready, tol=0.01, max_speed=0.5)
+        while True:
+            on_at = self.recall() if env.decision_step() else self.memory
+            if env.t - on_at >= target_steps - PUSH_LEAD_STEPS:
+                break
+            yield sk.hold(ready)
+        push_to = np.array([tip[0], pivot[1] + 0.03, tip[2] - 0.015])
+        yield from sk.move(push_to, tol=0.01, budget=30, max_speed=0.5)
+        yield from sk.move(push_to + [0, 0, 0.07], tol=0.02)
+
+    def guess(self):
+        """Guess when the flame came on. Made once, at the first decision step (elapsed = 1 s): the guessed
+        elapsed time is drawn so that the resulting switch-off time is uniform over every duration's window."""
+        if self.guessed:
+            return self.memory
+        env = self.env
+        lo = min(env.durations) * CONTROL_FREQ - env.tol_steps
+        hi = max(env.durations) * CONTROL_FREQ + env.tol_steps
+        target = env.spec.params["duration_s"] * CONTROL_FREQ
+        guessed_elapsed = CONTROL_FREQ + target - self.rng.uniform(lo, hi)
+        return env.t - guessed_elapsed

@@ -1,0 +1,1 @@
+"""The kitchen world: fixtures built from MJCF primitives, movable objects, cameras, fast rendering."""

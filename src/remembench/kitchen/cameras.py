@@ -1,0 +1,35 @@
+"""The two policy cameras, with RoboCasa's names: a base-mounted agent view and the eye-in-hand view."""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+import numpy as np
+
+from remembench.kitchen.mjcf import fmt
+
+AGENTVIEW = "robot0_agentview_center"
+EYE_IN_HAND = "robot0_eye_in_hand"
+CAMERAS = (AGENTVIEW, EYE_IN_HAND)
+IMAGE_KEYS = tuple(f"{c}_image" for c in CAMERAS)
+
+
+def look_at_xyaxes(eye, target) -> str:
+    """MuJoCo ``xyaxes`` for a camera at ``eye`` looking at ``target`` with world z up in the image."""
+    fwd = np.asarray(target, float) - np.asarray(eye, float)
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    return fmt(np.concatenate([right, up]))
+
+
+def add_agentview_camera(worldbody: ET.Element, base_body: str = "mobilebase0_base",
+                         eye=(-0.05, 0.0, 2.15), target=(0.68, 0.0, 0.88), fovy: float = 62.0) -> None:
+    """Mount the agent-view camera on the mobile base (it moves with the base, as in RoboCasa)."""
+    for body in worldbody.iter("body"):
+        if body.get("name") == base_body:
+            ET.SubElement(body, "camera", name=AGENTVIEW, mode="fixed", pos=fmt(eye),
+                          xyaxes=look_at_xyaxes(eye, target), fovy=f"{fovy:.3g}")
+            return
+    raise ValueError(f"cannot mount {AGENTVIEW}: body {base_body!r} not in the model")

@@ -1,0 +1,75 @@
+"""Movable objects: robosuite's primitives for fruit, meat, vegetables and breadsticks; its mesh objects where named."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from robosuite.models.objects import BoxObject, CapsuleObject, CylinderObject
+
+# name -> (shape, half size, rgba). Fruit are boxes/capsules with rounded looks rather than spheres:
+# spheres roll away when nudged (see ROBOSUITE-NOTES).
+FRUIT = {
+    "apple": ("box", (0.024, 0.024, 0.024), (0.80, 0.10, 0.10, 1)),
+    "lemon": ("box", (0.027, 0.02, 0.02), (0.95, 0.85, 0.15, 1)),
+    "lime": ("box", (0.022, 0.022, 0.022), (0.35, 0.75, 0.20, 1)),
+    "orange": ("cylinder", (0.025, 0.022), (0.98, 0.55, 0.10, 1)),
+}
+MEAT = {
+    "steak": ("box", (0.045, 0.03, 0.012), (0.62, 0.18, 0.15, 1)),
+    "chicken": ("box", (0.04, 0.028, 0.014), (0.93, 0.75, 0.60, 1)),
+}
+VEGETABLES = {
+    "carrot": ("capsule", (0.016, 0.03), (0.95, 0.45, 0.08, 1)),
+    "broccoli": ("box", (0.022, 0.022, 0.022), (0.15, 0.55, 0.15, 1)),
+}
+BREAD = {
+    "breadstick": ("box", (0.05, 0.012, 0.012), (0.85, 0.65, 0.35, 1)),
+    "baguette": ("box", (0.05, 0.014, 0.014), (0.75, 0.50, 0.25, 1)),
+}
+BOTTLES = {
+    "olive oil": ("cylinder", (0.022, 0.045), (0.45, 0.55, 0.10, 1)),
+    "vinegar": ("cylinder", (0.022, 0.045), (0.55, 0.15, 0.20, 1)),
+    "soy sauce": ("cylinder", (0.022, 0.045), (0.20, 0.12, 0.08, 1)),
+}
+
+
+@dataclass(frozen=True)
+class ObjectKind:
+    shape: str
+    half_size: tuple
+    rgba: tuple
+
+    @property
+    def half_height(self) -> float:
+        if self.shape == "box":
+            return self.half_size[2]
+        if self.shape == "capsule":  # lying along y after the task's quaternion
+            return self.half_size[0]
+        return self.half_size[1]
+
+
+def kind(table: dict, name: str) -> ObjectKind:
+    if name not in table:
+        raise ValueError(f"unknown object {name!r}; choose one of {sorted(table)}")
+    return ObjectKind(*table[name])
+
+
+def make_object(name: str, k: ObjectKind, density: float = 600.0):
+    """A free-jointed primitive object; friction with rolling resistance so nothing rolls away."""
+    common = dict(name=name, rgba=list(k.rgba), density=density, friction=[1.5, 0.01, 0.001],
+                  solref=[0.01, 1.0], obj_type="all", duplicate_collision_geoms=True)
+    if k.shape == "box":
+        return BoxObject(size=list(k.half_size), **common)
+    if k.shape == "capsule":
+        return CapsuleObject(size=list(k.half_size), **common)
+    if k.shape == "cylinder":
+        return CylinderObject(size=list(k.half_size), **common)
+    raise ValueError(f"unknown shape {k.shape!r}")
+
+
+def lying_quat(shape: str) -> np.ndarray:
+    """Capsules and cylinders lie on their side (axis along y) so a top-down grasp closes on them."""
+    if shape == "capsule":
+        return np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])  # wxyz, 90 deg about x
+    return np.array([1.0, 0, 0, 0])

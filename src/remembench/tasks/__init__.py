@@ -1,0 +1,1 @@
+"""The eight ReMemBench tasks, grouped by the kind of memory they need."""

@@ -1,0 +1,136 @@
+"""Prospective-memory tasks: the robot must keep track of elapsed time since an event it caused."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from remembench.kitchen.fixtures import Counter, Saucer, Stove
+from remembench.kitchen.objects import MEAT, VEGETABLES, kind
+from remembench.tasks.base import CONTROL_FREQ, EpisodeSpec, KitchenTaskEnv
+from remembench.tasks.layout import COUNTER_X, COUNTER_Y, TOP_Z
+
+PAN_COLORS = {"steel pan": (0.55, 0.57, 0.60, 1), "black pan": (0.10, 0.10, 0.11, 1), "copper pan": (0.72, 0.45, 0.25, 1)}
+
+
+class CookingTaskEnv(KitchenTaskEnv):
+    """Stove with two burners; a pan with food on one of them. Tracks each burner's on-periods."""
+
+    CATEGORY = "prospective"
+    MEMORY_VARIABLE = "elapsed_time_since_on"
+    # durations (s) per variant and the tolerance on each side of the target
+    DURATIONS = {"lite": (2.5, 4.0, 5.5), "full": (6.0, 12.0, 18.0)}
+    TOLERANCE = {"lite": 0.75, "full": 3.0}
+
+    def build_scene(self):
+        self.add_fixture(Counter("counter", COUNTER_X, COUNTER_Y, TOP_Z))
+        self.stove = self.add_fixture(Stove("stove", (0.66, 0.0), burner_offsets=((0.0, 0.13), (0.0, -0.13)), top_z=TOP_Z))
+        self.pan_radius = 0.085
+        self._build_pan()
+        for m in MEAT:
+            self.add_object(f"meat_{m.replace(' ', '_')}", kind(MEAT, m), density=900)
+
+    def _build_pan(self):
+        # the pan is a fixture body moved onto the chosen burner at reset (not grasped in these tasks)
+        self.pan = self.add_fixture(Saucer("pan", (0.66, 0.13, TOP_Z + 0.019), radius=self.pan_radius,
+                                           rgba=PAN_COLORS["steel pan"]))
+
+    @property
+    def durations(self):
+        return self.DURATIONS[self.variant]
+
+    @property
+    def tol_steps(self) -> int:
+        return int(round(self.TOLERANCE[self.variant] * CONTROL_FREQ))
+
+    @property
+    def num_choices(self) -> int:
+        return len(self.durations)
+
+    def _reset_burners(self):
+        for k in self.stove.knobs:
+            k.set_angle(self.sim, 0.0)
+        self.on_since = [None] * len(self.stove.knobs)  # step when each burner was turned on
+        self.periods = [[] for _ in self.stove.knobs]  # finished (start, end) on-periods per burner
+
+    def _place_pan(self, burner: int, pan_name: str, meat: str):
+        p = self.stove.burner_pos(burner)
+        self.set_body_pos("pan", [p[0], p[1], TOP_Z + 0.019])
+        self.pan.pos = (p[0], p[1], TOP_Z + 0.019)
+        gid = [self.sim.model.geom_name2id("pan_base")] + [self.sim.model.geom_name2id(f"pan_rim{k}") for k in range(12)]
+        self.sim.model.geom_rgba[gid] = PAN_COLORS[pan_name]
+        self.place_object(f"meat_{meat}", p[:2], TOP_Z + 0.025)
+
+    def _track_burners(self):
+        for i in range(len(self.stove.knobs)):
+            on = self.stove.burner_on(self.sim, i)
+            if on and self.on_since[i] is None:
+                self.on_since[i] = self.t
+            elif not on and self.on_since[i] is not None:
+                self.periods[i].append((self.on_since[i], self.t))
+                self.on_since[i] = None
+
+    def elapsed_steps(self, burner: int) -> int | None:
+        s = self.on_since[burner]
+        return None if s is None else self.t - s
+
+    def duration_class(self, elapsed_steps: int) -> int:
+        """Which duration's window the elapsed time is nearest to."""
+        return int(np.argmin([abs(elapsed_steps / CONTROL_FREQ - d) for d in self.durations]))
+
+    def _cooked_right(self, burner: int, target_s: float, start_after: int = -1) -> bool:
+        """The first on-period of ``burner`` (starting after step ``start_after``) lasted target +- tolerance."""
+        periods = [p for p in self.periods[burner] if p[0] > start_after]
+        if not periods:
+            return False
+        s, e = periods[0]
+        return abs((e - s) - target_s * CONTROL_FREQ) <= self.tol_steps
+
+
+class CookMeat(CookingTaskEnv):
+    """Turn the burner under the pan on, wait the stated time, turn it off."""
+
+    TASK = "CookMeat"
+    HORIZONS = {"lite": 260, "full": 900}
+    DESCRIPTION = "Turn on the burner under the pan, cook for the stated time, turn it off."
+
+    def sample_episode(self, rng):
+        burner = int(rng.integers(2))
+        pan = str(rng.choice(list(PAN_COLORS)))
+        meat = str(rng.choice(list(MEAT)))
+        ci = int(rng.integers(self.num_choices)) if self.forced_memory is None else int(self.forced_memory)
+        d = self.durations[ci]
+        side = "left" if burner == 0 else "right"
+        instruction = (f"Turn on the {side} burner under the {pan} with the {meat}, cook it for {d:g} seconds, "
+                       f"then turn the burner off.")
+        return EpisodeSpec(instruction, dict(burner=burner, pan=pan, meat=meat, duration_s=d, duration_index=ci),
+                           memory_value=None, memory_class=ci)
+
+    def apply_episode(self, spec):
+        self._reset_burners()
+        self._place_pan(spec.params["burner"], spec.params["pan"], spec.params["meat"])
+
+    def task_step(self):
+        self._track_burners()
+
+    def is_success(self):
+        b = self.spec.params["burner"]
+        other_never_on = all(not self.periods[j] and self.on_since[j] is None for j in range(2) if j != b)
+        return self._cooked_right(b, self.spec.params["duration_s"]) and self.on_since[b] is None and other_never_on
+
+    def memory_now(self):
+        e = self.elapsed_steps(self.spec.params["burner"])
+        return None if e is None else e / CONTROL_FREQ
+
+    def cue_window(self):
+        # the switch-on moment is the cue: visible only on the step the flame appears
+        e = self.elapsed_steps(self.spec.params["burner"])
+        return e is not None and e <= 1
+
+    def decision_step(self):
+        # burner on, arm parked beside the knob: nothing in view tells how long it has been on
+        e = self.elapsed_steps(self.spec.params["burner"])
+        return e is not None and e >= CONTROL_FREQ and not self.periods[self.spec.params["burner"]]
+
+    def memory_class_now(self):
+        e = self.elapsed_steps(self.spec.params["burner"])
+        return None if e is None else self.duration_class(e)
