@@ -66,6 +66,16 @@ def default_state_keys(demo_file, demo: str) -> list[str]:
     return sorted(keys)
 
 
+def _front_padded(rows: np.ndarray, pads: int, dtype) -> np.ndarray:
+    """``rows`` as ``dtype`` with ``pads`` zero rows in front (one copy, no zero-fill of the rest)."""
+    if pads == 0:
+        return rows.astype(dtype, copy=rows.dtype != dtype)
+    out = np.empty((pads + len(rows), *rows.shape[1:]), dtype)
+    out[:pads] = 0
+    out[pads:] = rows
+    return out
+
+
 class HistoryDataset(Dataset):
     """Windows of ``memory_steps`` memory steps (stride ``memory_stride``) with H-step chunk targets.
 
@@ -267,12 +277,10 @@ class HistoryDataset(Dataset):
         for cam in self.cameras:
             frames = self._frames(d, cam, rows)
             if self._cache is not None:
-                out = np.zeros((T, self.tokens_per_camera, self.feature_dim), np.float32)
-                out[pads:] = frames
+                out = _front_padded(frames, pads, np.float32)
                 item[f"observation.features.{cam}"] = torch.from_numpy(out)
             else:
-                out = np.zeros((T, *self._image_shape), np.uint8)
-                out[pads:] = frames
+                out = _front_padded(frames, pads, np.uint8)
                 item[f"observation.images.{cam}"] = torch.from_numpy(np.ascontiguousarray(out.transpose(0, 3, 1, 2)))
         return item
 
