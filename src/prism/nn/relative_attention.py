@@ -66,7 +66,9 @@ class RelativeAttention(nn.Module):
             drop = torch.rand(b, 1, 1, lk, device=h.device) < self.token_drop
             visible = visible & (~drop | (rel == 0))  # a query always keeps its own key
         bias = (pos * self.scale).masked_fill(~visible, float("-inf"))
-        z = F.scaled_dot_product_attention(q + self.u[:, None], k, v, attn_mask=bias, scale=self.scale)
+        qu = q + self.u[:, None].to(q.dtype)
+        z = F.scaled_dot_product_attention(qu, k.to(qu.dtype), v.to(qu.dtype), attn_mask=bias.to(qu.dtype),
+                                           scale=self.scale)
         z = z.transpose(1, 2).reshape(b, lq, -1)
         if self.gate is not None:
             z = z * self.gate(h)
