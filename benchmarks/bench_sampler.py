@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-workers", type=int, nargs="+", default=[0, 2])
     p.add_argument("--batches", type=int, default=30, help="timed sampler batches per worker setting")
     p.add_argument("--in-memory", action="store_true")
-    p.add_argument("--train-steps", type=int, default=5, help="timed training steps (0: skip)")
+    p.add_argument("--train-steps", type=int, default=3, help="timed training steps after one warm-up (0: skip)")
     p.add_argument("--policy", default="prism")
     p.add_argument("--d-model", type=int, default=128)
     p.add_argument("--n-layers", type=int, default=4)
