@@ -28,6 +28,15 @@ TESTS_DIR = Path(__file__).parent
 REPO_SRC = TESTS_DIR.parent / "src"
 
 
+def _real_tasks() -> list[str]:
+    try:
+        import remembench
+
+        return list(remembench.available_tasks())
+    except (ImportError, AttributeError):
+        return []
+
+
 def fake_collect(out, episodes, **kw):
     kw.setdefault("workers", 1)
     kw.setdefault("seed", 3)
@@ -296,6 +305,13 @@ def test_config_errors_name_the_field():
         CollectConfig(**{**base, "out": Path("x.txt")})
 
 
+@pytest.mark.skipif(not _real_tasks(), reason="no ReMemBench tasks are registered yet")
+def test_unknown_task_lists_the_available_ones(tmp_path):
+    with pytest.raises(CollectionError, match=f"unknown task 'NoSuchTask'; available: .*{_real_tasks()[0]}"):
+        collect("NoSuchTask", 1, tmp_path / "d.hdf5", progress=False)
+    assert not list(tmp_path.iterdir()), "nothing is written for a bad task name"
+
+
 def test_expert_that_never_succeeds_gives_up_with_a_clear_error(tmp_path):
     with pytest.raises(CollectionError, match=r"failed on 3 consecutive seeds for episode 0"):
         fake_collect(tmp_path / "d.hdf5", 2, max_attempts=3,
@@ -341,14 +357,6 @@ def test_cli_collects_and_reports_errors(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- real tasks
-
-def _real_tasks() -> list[str]:
-    try:
-        import remembench
-
-        return list(remembench.available_tasks())
-    except (ImportError, AttributeError):
-        return []
 
 
 @pytest.mark.skipif(not _real_tasks(), reason="no ReMemBench tasks are registered yet")

@@ -20,9 +20,10 @@ Seeds
   Episode i (0-based) tries env seeds ``episode_seed(S, i, attempt)`` for attempt = 0, 1, ...
   until the expert succeeds: ``2**31 + x % 2**31`` with x the first 32 bits of
   ``numpy.random.SeedSequence(S, spawn_key=(i, attempt))``, so collection seeds never meet
-  evaluation seeds (all below 2**31). A failed attempt is discarded and the next seed is tried, so demo
-  i depends only on (S, i), never on the number of workers or on interruptions. The seed and
-  the attempt are recorded in ``ep_meta['seed']`` / ``ep_meta['attempt']``.
+  evaluation seeds (all below 2**31). A failed attempt is discarded and the next seed is
+  tried, so demo i depends only on (S, i), never on the number of workers or on
+  interruptions. The seed and the attempt are recorded in ``ep_meta['seed']`` /
+  ``ep_meta['attempt']``.
 """
 
 from __future__ import annotations
@@ -411,6 +412,12 @@ class Collection:
 
     def run(self) -> Path:
         cfg = self.cfg
+        if cfg.env_factory is None:  # fail before any process starts, with the list of names
+            import remembench
+
+            tasks = remembench.available_tasks()
+            if cfg.task not in tasks:
+                raise CollectionError(f"unknown task {cfg.task!r}; available: {', '.join(tasks)}")
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
         with _exclusive_lock(cfg.out):
             self._remove_stale_temporaries()
@@ -592,7 +599,7 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 1, seed: i
 # ----------------------------------------------------------------------------- command line
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("task", help="task name, e.g. CookMeat (see `remembench tasks`)")
+    parser.add_argument("task", help="task name, e.g. CookMeat (remembench.available_tasks() lists them)")
     parser.add_argument("--episodes", "-n", type=int, required=True, help="number of successful demos")
     parser.add_argument("--out", "-o", type=Path, required=True, help="output HDF5 file")
     parser.add_argument("--workers", "-w", type=int, default=1, help="expert processes (default 1)")
