@@ -195,3 +195,15 @@ def test_changed_builtin_encoder_code_makes_the_cache_stale(demos, monkeypatch):
     monkeypatch.setattr(frozen, "BUILTIN_CODE_VERSION", frozen.BUILTIN_CODE_VERSION + 1)
     with pytest.raises(StaleCacheError, match=r"encoder \(its weights or code\) changed"):
         open_feature_cache(demos, "cnn-random", log=None)
+
+
+def test_cli_errors_are_one_line_messages(demos, capsys):
+    from prism.cli import main
+
+    assert main(["cache-features", "--dataset", str(demos), "--encoder", "clip"]) == 2
+    assert "unknown encoder id 'clip'" in capsys.readouterr().err
+    assert main(["cache-features", "--dataset", str(demos.parent / "missing.hdf5"), "--encoder", "patch16"]) == 2
+    assert "missing.hdf5" in capsys.readouterr().err
+    assert main(["pretrain-encoder", "--dataset", str(demos), "--out", str(demos.parent / "m"),
+                 "--patch-size", "5"]) == 2
+    assert "multiple of patch_size (5)" in capsys.readouterr().err

@@ -247,6 +247,15 @@ def run(args: argparse.Namespace) -> int:
         print("prism cache-features: --cache-dir needs a single --dataset (caches are named by encoder id only)",
               file=sys.stderr)
         return 2
+    try:
+        _cache_all(args)
+    except (ValueError, FileNotFoundError, StaleCacheError) as e:  # EncoderIdError, DatasetError are ValueErrors
+        print(f"prism cache-features: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _cache_all(args: argparse.Namespace) -> None:
     encoder = load_frozen_encoder(args.encoder, device=args.device, batch_size=args.batch_size)
     for dataset in args.dataset:
         path = cache_path(dataset, encoder.id, args.cache_dir)
@@ -259,4 +268,3 @@ def run(args: argparse.Namespace) -> int:
         if problem not in (None, "it does not exist"):
             print(f"[cache-features] {path} is stale: {problem}; rebuilding")
         build_feature_cache(dataset, encoder, args.cameras, args.cache_dir, chunk=args.batch_size)
-    return 0

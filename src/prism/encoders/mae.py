@@ -20,6 +20,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -248,8 +249,13 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     fields = {f.name for f in dataclasses.fields(MAEConfig)}
-    cfg = MAEConfig(**{k: v for k, v in vars(args).items() if k in fields})
-    frames, sources = load_frames(args.dataset, args.cameras, cfg.max_frames)
+    try:
+        cfg = MAEConfig(**{k: v for k, v in vars(args).items() if k in fields})
+        frames, sources = load_frames(args.dataset, args.cameras, cfg.max_frames)
+        cfg.vit_config(int(frames.shape[1]))  # patch size / token grid fit the images
+    except (ValueError, FileNotFoundError) as e:  # DatasetError is a ValueError
+        print(f"prism pretrain-encoder: {e}", file=sys.stderr)
+        return 2
     print(f"[mae] {len(frames)} frames {frames.shape[1]}x{frames.shape[2]} from {len(sources)} file(s)")
     model, history = pretrain_mae(frames, cfg)
     held_out = frames[:: max(1, len(frames) // 256)][:256]
