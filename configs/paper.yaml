@@ -17,10 +17,10 @@ model:
   local_layers: 2
   fusion_layers: 1
   head_hidden: 1024
-  memory_steps: 128
   chunk_size: 32
   gate: mlp
 data:
+  memory_steps: 128      # window T; also the policy's memory budget n unless the policy fixes it (prism-nomem: n=1)
   path: data/demos.hdf5
   encoder_id: vit-mae:encoders/vit-mae   # frozen encoder written by `prism pretrain-encoder`
   cameras: [robot0_agentview_center, robot0_eye_in_hand]

@@ -11,8 +11,8 @@ model:
   n_layers: 3
   n_heads: 4
   head_hidden: 256
-  memory_steps: 16
 data:
+  memory_steps: 16      # window T; also the policy's memory budget n unless the policy fixes it (prism-nomem: n=1)
   path: data/quickstart/demos.hdf5
   encoder_id: patch16
   memory_stride: 4

@@ -9,8 +9,8 @@ model:
   n_layers: 3          # 1 local + 1 global + 1 fusion
   n_heads: 2
   head_hidden: 64
-  memory_steps: 8
 data:
+  memory_steps: 8      # window T; also the policy's memory budget n unless the policy fixes it (prism-nomem: n=1)
   path: data/demos.hdf5
   encoder_id: patch4   # parameter-free frozen features, K=4 tokens of D=48 per camera
   memory_stride: 4

@@ -138,6 +138,20 @@ def test_repo_configs_load_and_paper_recipe_matches_the_brief():
     assert len(paper.data.cameras) == 2 and paper.data.encoder_id  # frozen encoder, cached features
 
 
+def test_memory_budget_and_window_resolution():
+    from prism.train import resolve_window
+
+    qs = ROOT / "configs" / "quickstart.yaml"
+    window = RunConfig.load(qs).data.memory_steps
+    # (policy budget n, window T, chunk H, text_dim)
+    assert resolve_window(RunConfig.load(qs))[:2] == (window, window)
+    assert resolve_window(RunConfig.load(qs, ["model.policy=prism-nomem"]))[:2] == (1, window)  # same data
+    assert resolve_window(RunConfig.load(qs, ["model.memory_steps=4"]))[:2] == (4, window)
+    assert resolve_window(RunConfig.load(qs, ["data.memory_steps=null", "model.memory_steps=4"]))[:2] == (4, 4)
+    with pytest.raises(ConfigError, match="model.chunk_size=8 and data.chunk_size=16 disagree"):
+        resolve_window(RunConfig.load(qs, ["model.chunk_size=8"]))
+
+
 def test_unknown_fields_are_rejected_by_dotted_name(tmp_path):
     cfg_file = tmp_path / "c.yaml"
     cfg_file.write_text(yaml.safe_dump({"train": {"lrr": 1e-3}}))

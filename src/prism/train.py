@@ -459,9 +459,13 @@ class Trainer:
             self._save_final(policy_dir)
             done = self.state.step - start_step
             loss = last_metrics.get("loss", float("nan"))
-            print(f"[prism train] {cfg.name}: {done} steps ({self.state.step}/{self.total_steps}) in {seconds:.1f} s, "
-                  f"final loss {loss:.4f}, {total_timesteps / max(seconds, 1e-9):.0f} supervised timesteps/s "
-                  f"-> {policy_dir}", flush=True)
+            if done == 0:
+                print(f"[prism train] {cfg.name}: already complete ({self.state.step}/{self.total_steps} steps) "
+                      f"-> {policy_dir}", flush=True)
+            else:
+                print(f"[prism train] {cfg.name}: {done} steps ({self.state.step}/{self.total_steps}) in {seconds:.1f} s, "
+                      f"final loss {loss:.4f}, {total_timesteps / max(seconds, 1e-9):.0f} supervised timesteps/s "
+                      f"-> {policy_dir}", flush=True)
         barrier(self.dist)
         return policy_dir
 
@@ -583,6 +587,10 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, ckpt.CheckpointError, FileNotFoundError) as e:
         print(f"prism train: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\nprism train: interrupted; run the same command to resume from {cfg.run_dir / 'checkpoints'}",
+              file=sys.stderr)
+        return 130
     return 0
 
 
