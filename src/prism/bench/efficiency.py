@@ -33,6 +33,7 @@ from ..policies import available_policies, make_policy
 from ..policies.prism import PrismPolicy
 from ..nn.attention import TokenMeta
 from .memory import PeakMemory
+from .streaming import random_observation, streaming_cost
 
 CORE = ("prism", "full", "hybrid")
 PAPER_TOKENS_PER_CAMERA = 198   # 1 proprio + 2 x 198 visual + 1 action = 398 tokens per step
@@ -62,15 +63,6 @@ class EfficiencySettings:
                    stream_steps=5, train_repeats=1, unit_repeats=3, device=device, threads=threads, quick=True)
 
 
-def _random_obs(cfg, b: int, device) -> dict:
-    obs = {"observation.state": torch.randn(b, cfg.state_dim, device=device),
-           "task": torch.randn(b, cfg.text_dim, device=device),
-           "action": torch.randn(b, cfg.action_dim, device=device)}
-    for cam in cfg.cameras:
-        obs[f"observation.features.{cam}"] = torch.randn(b, cfg.tokens_per_camera, cfg.feature_dim, device=device)
-    return obs
-
-
 def _sync(device) -> None:
     if torch.device(device).type == "cuda":
         torch.cuda.synchronize(device)
@@ -79,7 +71,7 @@ def _sync(device) -> None:
 def prefill_stream(policy: PrismPolicy, n_steps: int, device) -> None:
     """Reset and fill the KV cache as if ``n_steps - 1`` steps had run; the next call is step n."""
     policy.reset(1)
-    policy.select_action(_random_obs(policy.config, 1, device))
+    policy.select_action(random_observation(policy))
     state = policy._memory.stack
     reps = n_steps - 1
     if reps <= 1:
@@ -102,14 +94,12 @@ def prefill_stream(policy: PrismPolicy, n_steps: int, device) -> None:
 
 
 def measure_stream(policy, n: int, steps: int, device) -> dict:
-    obs = _random_obs(policy.config, 1, device)
-    if isinstance(policy, PrismPolicy):
-        prefill_stream(policy, n, device)
-    else:
-        policy.reset(1)
-        with torch.no_grad():
-            for _ in range(n - 1):
-                policy.select_action(obs)
+    """Seconds per new step with n steps in memory, and the bytes of the streaming state."""
+    if not isinstance(policy, PrismPolicy):  # recurrent / segment state: fill it with real steps
+        r = streaming_cost(policy, n - 1, timed_steps=steps)
+        return {"seconds": r["seconds_per_step"], "kv_bytes": r["state_bytes"], "peak_bytes": None}
+    obs = random_observation(policy)
+    prefill_stream(policy, n, device)
     policy.select_action(obs)  # warm-up step (its cache entry expires like any other)
     _sync(device)
     t0 = time.perf_counter()

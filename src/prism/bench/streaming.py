@@ -34,8 +34,7 @@ def random_observation(policy: Policy, batch_size: int = 1, generator: torch.Gen
         else:
             obs[f"observation.images.{cam}"] = torch.randint(0, 256, (batch_size, 3, cfg.image_size, cfg.image_size),
                                                              dtype=torch.uint8, generator=generator).to(device)
-    extra = getattr(policy, "extra_observation_shapes", None)
-    for key, shape in (extra() if extra is not None else {}).items():
+    for key, shape in policy.extra_observation_shapes().items():
         obs[key] = torch.rand(batch_size, *shape, generator=generator).to(device)
     return obs
 

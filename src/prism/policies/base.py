@@ -180,6 +180,10 @@ class Policy(nn.Module):
     def memory_nbytes(self, memory: Any) -> int:
         return 0
 
+    def extra_observation_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Per-step observation keys beyond the shared layout, with their shapes (no batch dim)."""
+        return {}
+
     def auxiliary_loss(self, features: Tensor, batch: Mapping[str, Any], valid_steps: Tensor) -> dict[str, Tensor]:
         """Extra losses an architecture adds (e.g. past-token prediction). Default: none."""
         return {}
