@@ -16,6 +16,10 @@ Crash safety and resume
   A larger N extends an existing FILE; the settings (task, variant, seed, camera size, ...)
   must match the ones FILE.parts / FILE were collected with.
 
+Memory
+  An episode is held in memory until it succeeds (failed attempts are never written): about
+  2 x H x W x 3 bytes per control step per worker, ~30 MB for a 300-step lite episode at 128 px.
+
 Seeds
   Episode i (0-based) tries env seeds ``episode_seed(S, i, attempt)`` for attempt = 0, 1, ...
   until the expert succeeds: ``2**31 + x % 2**31`` with x the first 32 bits of

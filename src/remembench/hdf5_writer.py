@@ -2,7 +2,8 @@
 
 Layout (docs/interfaces.md section 3)::
 
-    data/                 attrs: env_args (JSON), total (int), remembench_collection (JSON)
+    data/                 attrs: env_args (JSON), total (int), remembench_collection (JSON
+                                 settings a resume must match), writer (format version)
       demo_0/             attrs: num_samples, model_file (MJCF XML), ep_meta (JSON), content_sha256
         actions           (N, Da) float32
         states            (N, S) float64
