@@ -295,11 +295,24 @@ def test_train_writes_the_run_folder_and_learns(tmp_path):
     assert policy.config.memory_steps == 4 and policy.config.state_dim == 5 and policy.config.chunk_size == 4
     assert json.loads((policy_dir / "observation_adapter.json").read_text())["cameras"] == ["cam0"]
     assert torch.allclose(policy.normalizer.action_std, torch.full((3,), 0.8))  # dataset stats applied
-    # running the finished run again resumes at its end: nothing changes
+    # running the finished run again resumes at its end: nothing changes; a half-written save is cleared
     before = _weights(policy_dir)
+    (run / "checkpoints" / ".tmp_step_81_123").mkdir()
     train(cfg)
     after = _weights(policy_dir)
     assert all(torch.equal(before[k], after[k]) for k in before)
+    assert not list((run / "checkpoints").glob(".tmp_*"))
+
+
+def test_init_from_starts_at_the_trained_weights(tmp_path):
+    source = train(tiny_config(tmp_path, name="source", train={"max_steps": 3}))
+    trainer = Trainer(tiny_config(tmp_path, name="finetune", train={"init_from": str(source.parent)}))
+    expect = _weights(source)
+    assert all(torch.equal(v, expect[k]) for k, v in trainer.policy.state_dict().items())
+    with pytest.raises(ckpt.CheckpointError, match="holds a 'prism' policy"):
+        Trainer(tiny_config(tmp_path, name="other", model={"policy": "lstm", "d_model": 16, "n_layers": 2,
+                                                            "text_dim": 16, "head_hidden": 32},
+                            train={"init_from": str(source)}))
 
 
 @pytest.mark.parametrize("name", prism.available_policies())

@@ -255,8 +255,12 @@ class Trainer:
 
     # ------------------------------------------------------------------ set-up helpers -----
     def _init_from(self, path: Path) -> None:
+        """Start from trained weights (and their normalisation): a policy folder, a checkpoint
+        step folder or a run folder."""
         from .policies.registry import load_policy
 
+        if not (path / "config.json").is_file() and (path / "policy" / "config.json").is_file():
+            path = path / "policy"
         source = load_policy(path)
         problems = layout_mismatch(source.config.to_dict(), self.policy.config.to_dict())
         if problems:
@@ -388,6 +392,9 @@ class Trainer:
         ck_dir = run_dir / "checkpoints"
         if overwrite and self.dist.is_main and run_dir.exists():
             shutil.rmtree(run_dir)
+        if self.dist.is_main and ck_dir.is_dir():
+            for stale in ck_dir.glob(".tmp_step_*"):  # a save cut short by a kill
+                shutil.rmtree(stale, ignore_errors=True)
         barrier(self.dist)
         last = ckpt.latest_checkpoint(ck_dir)
         if last is not None and not resume:
