@@ -24,11 +24,11 @@ def prepare_data(task: str, variant: str, episodes: int, out_dir: Path, *, worke
     """Collect ``episodes`` expert demonstrations (resumable) and build their feature cache."""
     from remembench.collect import collect
 
-    from .data.features import build_feature_cache
+    from .data.features import open_feature_cache
 
     dataset = Path(out_dir) / f"{task}-{variant}.hdf5"
     collect(task, episodes, dataset, workers=workers, seed=seed, variant=variant)
-    build_feature_cache(dataset, encoder_id)
+    open_feature_cache(dataset, encoder_id, rebuild=True).close()  # reused while it matches
     return dataset
 
 
