@@ -413,6 +413,26 @@ def test_resume_after_sigkill_gives_the_same_weights(tmp_path):
     lines = [json.loads(x)["step"] for x in (cfg.run_dir / "metrics.jsonl").read_text().splitlines()]
     assert lines == sorted(set(lines)) and lines[-1] == steps   # no duplicate log lines after resume
 
+    # SIGTERM (pre-emption): the run checkpoints the step it reached, exits 143, and resumes exactly
+    stopped = tiny_config(tmp_path, name="stopped", model=model, train={**train_section, "checkpoint_every": 100})
+    stopped_file = tmp_path / "stopped.yaml"
+    stopped_file.write_text(stopped.to_yaml())
+    proc = _train_subprocess(stopped_file, env)
+    metrics_file = stopped.run_dir / "metrics.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and not (metrics_file.is_file() and metrics_file.stat().st_size):
+        time.sleep(0.005)  # the first log line (step 5) is written: training is under way
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 143, out
+    stopped_at = int((stopped.run_dir / "checkpoints" / "last").read_text().strip()[5:])
+    assert 5 <= stopped_at < steps and f"stopped by SIGTERM at step {stopped_at}/{steps}" in out
+    resumed = _train_subprocess(stopped_file, _subprocess_env())
+    out, _ = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, out
+    final = _weights(stopped.run_dir / "policy")
+    assert all(torch.equal(final[k], reference[k]) for k in reference)
+
 
 def test_resume_refuses_another_observation_layout_before_training(tmp_path):
     cfg = tiny_config(tmp_path, train={"max_steps": 4})

@@ -423,6 +423,7 @@ class Trainer:
 
             bar = tqdm(total=self.total_steps, initial=self.state.step, desc=cfg.name, dynamic_ncols=True,
                        disable=None)
+        stop = _StopOnSignal()
         start_step, t0 = self.state.step, time.perf_counter()
         window_sums: dict[str, float] = {}
         window_n, window_steps, window_t = 0, 0, time.perf_counter()
@@ -452,11 +453,18 @@ class Trainer:
                         last_metrics.update(epoch=self.state.epoch, timesteps_per_s=ts / max(dt, 1e-9))
                         log.write(step, last_metrics)
                         window_sums, window_n, window_steps, window_t = {}, 0, 0, time.perf_counter()
-                    if step % tc.checkpoint_every == 0 or step == self.total_steps:
+                    saved = step % tc.checkpoint_every == 0 or step == self.total_steps
+                    if saved:
                         self.save(ck_dir)
+                    if stop.requested(self.dist, self.device):
+                        if not saved:
+                            self.save(ck_dir)
+                        raise TrainingStopped(f"stopped by {stop.signal_name} at step {step}/{self.total_steps} "
+                                              f"with a checkpoint; run the same command to resume")
                     if self.state.batch_in_epoch == 0:
                         break  # epoch done: a new loader for the next one
         finally:
+            stop.uninstall()
             if bar is not None:
                 bar.close()
             log.close()
@@ -507,6 +515,48 @@ class Trainer:
                 "warmup_steps": self.warmup_steps, "window_steps": self.window, "world_size": self.dist.world_size,
                 "device": str(self.device), "torch": torch.__version__, "observation_adapter": self.adapter}
         (run_dir / "run_info.json").write_text(json.dumps(info, indent=2, sort_keys=True, default=str))
+
+
+class TrainingStopped(RuntimeError):
+    """SIGTERM/SIGINT asked the run to stop; it saved a checkpoint at the step it had reached."""
+
+
+class _StopOnSignal:
+    """The first SIGTERM (cluster pre-emption) or Ctrl-C stops the run at the end of the current
+    step, after a checkpoint; a second Ctrl-C interrupts at once. Every rank agrees on stopping
+    (one tiny all-reduce per step under DDP), so no rank waits in a collective forever."""
+
+    def __init__(self):
+        import signal
+        import threading
+
+        self.signal_name, self._flag, self._old = "", False, {}
+        if threading.current_thread() is not threading.main_thread():
+            return  # signal handlers can only be set from the main thread
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self._old[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        import signal
+
+        if self._flag and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self._flag, self.signal_name = True, signal.Signals(signum).name
+
+    def requested(self, info: DistInfo, device: torch.device) -> bool:
+        if not info.enabled:
+            return self._flag
+        flag = all_reduce_sum(info, [1.0 if self._flag else 0.0], device)[0] > 0
+        if flag and not self.signal_name:
+            self.signal_name = "another rank's signal"
+        return flag
+
+    def uninstall(self) -> None:
+        import signal
+
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        self._old = {}
 
 
 class _RunLog:
@@ -594,6 +644,9 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, ckpt.CheckpointError, FileNotFoundError) as e:
         print(f"prism train: {e}", file=sys.stderr)
         return 2
+    except TrainingStopped as e:
+        print(f"prism train: {e}", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print(f"\nprism train: interrupted; run the same command to resume from {cfg.run_dir / 'checkpoints'}",
               file=sys.stderr)
