@@ -127,7 +127,7 @@ def resolve_window(cfg: RunConfig) -> tuple[int, int, int, int]:
     return memory, window, pick("chunk_size", cfg.data.chunk_size), pick("text_dim", cfg.data.text_dim)
 
 
-def data_layout(dataset, chunk_size: int) -> dict[str, Any]:
+def data_layout(dataset, chunk_size: int, text_dim: int) -> dict[str, Any]:
     if not callable(getattr(dataset, "policy_overrides", None)):
         raise TypeError(f"{type(dataset).__name__} has no policy_overrides(): a training dataset must say its "
                         f"observation layout ({', '.join(DATA_LAYOUT_KEYS)})")
@@ -138,6 +138,9 @@ def data_layout(dataset, chunk_size: int) -> dict[str, Any]:
     if "chunk_size" in given and given["chunk_size"] != chunk_size:
         raise ConfigError(f"the dataset yields chunks of {given['chunk_size']} actions, the policy predicts "
                           f"{chunk_size}; set data.chunk_size and model.chunk_size alike")
+    if "text_dim" in given and given["text_dim"] != text_dim:
+        raise ConfigError(f"the dataset yields instruction embeddings of width {given['text_dim']}, the policy "
+                          f"expects {text_dim}; set data.text_dim and model.text_dim alike")
     layout = {k: given[k] for k in DATA_LAYOUT_KEYS if k in given}
     if "cameras" in layout:
         layout["cameras"] = tuple(layout["cameras"])
@@ -207,7 +210,7 @@ class Trainer:
 
         self.memory_steps, self.window, chunk, text_dim = resolve_window(cfg)
         self.dataset = dataset if dataset is not None else build_dataset(cfg, self.window, chunk, text_dim)
-        layout = data_layout(self.dataset, chunk)
+        layout = data_layout(self.dataset, chunk, text_dim)
         clash = [f"model.{k}={cfg.model.overrides[k]!r} but the dataset gives {v!r}"
                  for k, v in layout.items() if k in cfg.model.overrides
                  and _norm(cfg.model.overrides[k]) != _norm(v)]
@@ -216,7 +219,7 @@ class Trainer:
                               + " (remove these model fields; they are read from the dataset)")
         self.policy_kwargs = {**layout, "memory_steps": self.memory_steps, "chunk_size": chunk, "text_dim": text_dim}
         self.adapter = observation_adapter_settings(self.dataset)
-        policy_cfg = cfg.model.policy_config(**{**self.policy_kwargs})
+        policy_cfg = cfg.model.policy_config(**self.policy_kwargs)
         check_visual_inputs(layout, policy_cfg.vision_encoder)
 
         torch.manual_seed(cfg.seed)  # identical initial weights on every rank
