@@ -191,6 +191,10 @@ def test_dotted_overrides_coerce_types_and_round_trip(tmp_path):
     saved = tmp_path / "saved.yaml"
     saved.write_text(cfg.to_yaml())
     assert RunConfig.load(saved).to_dict() == cfg.to_dict()
+    grid = cfg.with_overrides(["model.policy=full", "seed=2"])
+    assert (grid.model.policy, grid.seed, grid.train.lr, cfg.model.policy) == ("full", 2, 1e-3, "prism")
+    with pytest.raises(ConfigError, match="unknown field 'seeds'"):
+        cfg.with_overrides(["seeds=2"])
 
 
 # ---------------------------------------------------------------------- schedule ----------

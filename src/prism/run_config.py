@@ -276,6 +276,10 @@ class RunConfig:
                               f"got {type(data).__name__}")
         return _build(cls, data, "", source)
 
+    def with_overrides(self, overrides: list[str] | tuple[str, ...]) -> "RunConfig":
+        """A validated copy with dotted ``key=value`` overrides applied (e.g. for a grid of runs)."""
+        return type(self).from_dict(apply_overrides(self.to_dict(), overrides))
+
     @classmethod
     def load(cls, path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> "RunConfig":
         """Read a YAML file and apply dotted ``key=value`` overrides."""
