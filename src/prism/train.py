@@ -203,8 +203,7 @@ class Trainer:
         self.device = resolve_device(tc.device, int(os.environ.get("LOCAL_RANK", "0")))
         self.dist = dist_info if dist_info is not None else init_distributed(self.device)
         if self.device.type == "cuda":
-            torch.backends.cuda.matmul.allow_tf32 = True
-            torch.backends.cudnn.allow_tf32 = True
+            torch.set_float32_matmul_precision("high")  # TF32 matmuls for fp32 work (cuDNN convs use TF32 by default)
 
         from .policies.registry import make_policy
 
