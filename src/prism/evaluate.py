@@ -21,8 +21,8 @@ from typing import Any
 from .evaluation.agents import PolicyAgent
 from .evaluation.report import category_table, markdown_table, plot_gate_trace, write_json, write_videos
 from .evaluation.runner import RolloutConfig, RolloutResult, run_rollouts
+from .train import TRAINING_DATA_FILE
 
-TRAINING_DATA_FILE = "training_data.json"
 CATEGORY_NAMES = {"spatial": "spatial", "prospective": "prospective", "associative": "object-associative",
                   "object_set": "object-set"}
 
@@ -36,23 +36,6 @@ def task_category(task: str) -> str:
 
     cls = task_class(task)
     return getattr(cls, "category", None) or CATEGORY_NAMES.get(TASKS[task][0].rsplit(".", 1)[-1], "uncategorised")
-
-
-def _training_data_from_run(config_yaml: Path) -> dict:
-    """memory_stride and tasks of a run, from its resolved config and its dataset."""
-    import yaml
-
-    data = (yaml.safe_load(config_yaml.read_text()) or {}).get("data", {})
-    info = {"memory_stride": int(data.get("memory_stride", 1)), "tasks": []}
-    path = Path(data.get("path", ""))
-    if path.is_file():
-        from .data.hdf5 import DemoFile
-
-        with DemoFile(path) as f:
-            task = (f.env_args.get("env_kwargs") or {}).get("task")
-            if task:
-                info["tasks"] = [str(task)]
-    return info
 
 
 @dataclass
@@ -83,8 +66,6 @@ class Checkpoint:
         info = {}
         if (path / TRAINING_DATA_FILE).exists():
             info = json.loads((path / TRAINING_DATA_FILE).read_text())
-        elif (path.parent / "config.yaml").exists():  # a policy folder inside its run folder
-            info = _training_data_from_run(path.parent / "config.yaml")
         stride = memory_stride or int(info.get("memory_stride", 1))
         return cls(path, policy, adapter, stride, list(info.get("tasks", [])))
 

@@ -91,6 +91,25 @@ def observation_adapter_settings(dataset) -> dict | None:
     raise TypeError(f"cannot serialise the observation adapter {type(adapter).__name__}: give it to_dict()")
 
 
+TRAINING_DATA_FILE = "training_data.json"
+
+
+def training_data_info(cfg: RunConfig) -> dict[str, Any]:
+    """What the evaluator must know about the training data: memory stride and task names."""
+    info: dict[str, Any] = {"dataset": cfg.data.path, "memory_stride": cfg.data.memory_stride, "tasks": []}
+    path = Path(cfg.data.path)
+    if path.is_file() and path.suffix in (".hdf5", ".h5"):
+        from .data.hdf5 import DemoFile
+
+        try:
+            with DemoFile(path) as f:
+                task = (f.env_args.get("env_kwargs") or {}).get("task")
+                info["tasks"] = [str(task)] if task else []
+        except Exception:  # a foreign file without env_args: no task restriction recorded
+            pass
+    return info
+
+
 def _batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
     return {k: (v.to(device, non_blocking=True) if isinstance(v, Tensor) else v) for k, v in batch.items()}
 
@@ -218,6 +237,7 @@ class Trainer:
                               + " (remove these model fields; they are read from the dataset)")
         self.policy_kwargs = {**layout, "memory_steps": self.memory_steps, "chunk_size": chunk, "text_dim": text_dim}
         self.adapter = observation_adapter_settings(self.dataset)
+        self.training_data = training_data_info(cfg)
         policy_cfg = cfg.model.policy_config(**self.policy_kwargs)
         check_visual_inputs(layout, policy_cfg.vision_encoder)
 
@@ -506,6 +526,7 @@ class Trainer:
             self.policy.save_pretrained(tmp)
         if self.adapter is not None:
             (tmp / "observation_adapter.json").write_text(json.dumps(self.adapter, indent=2, sort_keys=True))
+        (tmp / TRAINING_DATA_FILE).write_text(json.dumps(self.training_data, indent=2, sort_keys=True))
         if policy_dir.exists():
             shutil.rmtree(policy_dir)
         tmp.rename(policy_dir)
