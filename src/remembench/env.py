@@ -143,6 +143,9 @@ class RememEnv(gym.Env):
     def _observation(self) -> dict:
         raw = self.sim_env._get_observations(force_update=True)
         obs = {k: np.asarray(raw[k], dtype=np.float32).reshape(self._proprio_dims[k]) for k in PROPRIO_KEYS}
+        for k in PROPRIO_KEYS:
+            if k.endswith("_quat"):
+                obs[k] = canonical_quat(obs[k])
         if self.options.render:
             obs.update(self.render_cameras())
         obs["instruction"] = self.sim_env.spec.instruction
@@ -188,6 +191,12 @@ class RememEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+def canonical_quat(q: np.ndarray) -> np.ndarray:
+    """q and -q are the same rotation; fix the sign (largest component positive) so a gripper pointing
+    straight down does not flip between two far-apart encodings from one step to the next."""
+    return -q if q[np.argmax(np.abs(q))] < 0 else q
 
 
 def _jsonable(v):

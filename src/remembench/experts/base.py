@@ -27,6 +27,7 @@ class Expert:
         self.rng = np.random.default_rng(seed)
         self.memory: Any = None
         self.guessed = False
+        self.committed = False  # True once an action has depended on the recalled memory
         self._plan: Iterator[np.ndarray] | None = None
         self.skills: Skills | None = None
 
@@ -34,6 +35,7 @@ class Expert:
     def reset(self, obs, info) -> None:
         self.memory = None
         self.guessed = False
+        self.committed = False
         self.info = info
         self.skills = Skills(self.env, self.rng, self.noise)
         self._plan = self.plan()
@@ -52,12 +54,22 @@ class Expert:
     def remember(self, value) -> None:
         self.memory = value
 
-    def recall(self):
-        """The remembered value at a decision step; the memoryless expert guesses instead."""
+    def recall(self, commit: bool = True):
+        """The remembered value at a decision step; the memoryless expert guesses instead.
+
+        ``commit``: the action about to be taken depends on the value (from here on observations
+        reveal the decision). Plans that only check the value and keep waiting pass False and
+        call ``commit()`` when they act on it.
+        """
         if self.memoryless:
             self.memory = self.guess()
             self.guessed = True
+        if commit:
+            self.committed = True
         return self.memory
+
+    def commit(self) -> None:
+        self.committed = True
 
     def guess(self):
         raise NotImplementedError

@@ -6,6 +6,7 @@ import numpy as np
 
 from remembench.experts.base import Expert
 from remembench.tasks.base import CONTROL_FREQ
+from remembench.tasks.prospective import DECISION_AFTER_S
 
 PUSH_LEAD_STEPS = 6  # the off-push takes about this many steps from the waiting pose until the flame goes out
 
@@ -18,7 +19,8 @@ class CookMeatExpert(Expert):
         b = env.spec.params["burner"]
         knob = env.stove.knobs[b]
         target = env.spec.params["duration_s"] * CONTROL_FREQ
-        yield from sk.push_lever(knob.tip_pos(env.sim), direction=-1.0, lift=False)
+        yield from sk.push_lever(knob.tip_pos(env.sim), direction=-1.0, lift=False,
+                                 until=lambda: knob.angle(env.sim) > knob.max_angle - 0.03)
         # the flame is the cue: remember when it came on
         on_at = env.on_since[b] if env.on_since[b] is not None else env.t
         self.remember(on_at)
@@ -28,21 +30,24 @@ class CookMeatExpert(Expert):
         env, sk = self.env, self.skills
         tip = knob.tip_pos(env.sim)
         pivot = env.sim.data.get_body_xpos(f"{knob.name}_lever")
-        ready = tip + np.array([0, -0.05, -0.015])
-        # hop over the tipped lever to its far side and wait there, ready to push it back
-        yield from sk.move_via([sk.eef_pos() + [0, 0, 0.045], [ready[0], ready[1], tip[2] + 0.03]], tol=0.015)
-        yield from sk.move(ready, tol=0.01, max_speed=0.5)
+        # wait on the far side of the tipped lever, below its tipped top (0.045 m above the pivot) so the push back is nearly perpendicular to it
+        h = 0.045
+        ready = np.array([pivot[0], tip[1] - 0.035, pivot[2] + h])  # clear of the tipped top when descending
+        yield from sk.move(sk.eef_pos() + [0, 0, 0.04], tol=0.015)
+        yield from sk.move([ready[0], ready[1], tip[2] + 0.03], tol=0.015)
+        yield from sk.move(ready, tol=0.006, max_speed=0.3)
         while True:
-            on_at = self.recall() if env.decision_step() else self.memory
+            on_at = self.recall(commit=False) if env.decision_step() else self.memory
             if env.t - on_at >= target_steps - PUSH_LEAD_STEPS:
+                self.commit()
                 break
             yield sk.hold(ready)
-        push_to = np.array([tip[0], pivot[1] + 0.03, tip[2] - 0.015])
-        yield from sk.move(push_to, tol=0.01, budget=30, max_speed=0.5)
+        push_to = np.array([tip[0], pivot[1] + 0.03, ready[2]])
+        yield from sk.move(push_to, tol=0.01, budget=30, max_speed=0.5, until=lambda: knob.angle(env.sim) < 0.15)
         yield from sk.move(push_to + [0, 0, 0.07], tol=0.02)
 
     def guess(self):
-        """Guess when the flame came on. Made once, at the first decision step (elapsed = 1 s): the guessed
+        """Guess when the flame came on. Made once, at the first decision step (elapsed = DECISION_AFTER_S): the guessed
         elapsed time is drawn so that the resulting switch-off time is uniform over every duration's window."""
         if self.guessed:
             return self.memory
@@ -50,5 +55,5 @@ class CookMeatExpert(Expert):
         lo = min(env.durations) * CONTROL_FREQ - env.tol_steps
         hi = max(env.durations) * CONTROL_FREQ + env.tol_steps
         target = env.spec.params["duration_s"] * CONTROL_FREQ
-        guessed_elapsed = CONTROL_FREQ + target - self.rng.uniform(lo, hi)
+        guessed_elapsed = DECISION_AFTER_S * CONTROL_FREQ + target - self.rng.uniform(lo, hi)
         return env.t - guessed_elapsed

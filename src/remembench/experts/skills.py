@@ -65,10 +65,14 @@ class Skills:
         return self.action_toward(self.eef_pos() if target is None else target)
 
     # --- skills ---
-    def move(self, target, tol: float = 0.008, budget: int = 80, max_speed: float = 0.6) -> Iterator[np.ndarray]:
+    def move(self, target, tol: float = 0.008, budget: int = 80, max_speed: float = 0.6,
+             until=None) -> Iterator[np.ndarray]:
+        """Go to ``target``; stop early when the optional predicate ``until()`` holds (e.g. a lever flipped)."""
         target = np.asarray(target, float)
         for _ in range(budget):
             if np.linalg.norm(target - self.eef_pos()) < tol and self.rot_error() < 0.05:
+                return
+            if until is not None and until():
                 return
             yield self.action_toward(target, max_speed=max_speed)
 
@@ -109,7 +113,8 @@ class Skills:
         yield from self.move([pos[0], pos[1], carry_z], tol=0.02)
 
     def push_lever(self, tip, direction: float, height_below_tip: float = 0.018, clear_z: float = 0.06,
-                   reach: float = 0.045, start_offset: float = 0.04, lift: bool = True) -> Iterator[np.ndarray]:
+                   reach: float = 0.045, start_offset: float = 0.04, lift: bool = True,
+                   until=None) -> Iterator[np.ndarray]:
         """Tip a sideways lever: come down beside its top on the opposite side, sweep along ``direction`` (+1/-1 in y)."""
         tip = np.asarray(tip, float)
         yield from self.set_gripper(GRIPPER_CLOSED, steps=1)
@@ -117,6 +122,6 @@ class Skills:
         yield from self.move([side[0], side[1], tip[2] + clear_z], tol=0.015)
         yield from self.move([side[0], side[1], tip[2] - height_below_tip], tol=0.008, max_speed=0.4)
         yield from self.move([tip[0], tip[1] + direction * reach, tip[2] - height_below_tip], tol=0.01, budget=30,
-                             max_speed=0.35)
+                             max_speed=0.35, until=until)
         if lift:
             yield from self.move([tip[0], tip[1] + direction * reach, tip[2] + clear_z], tol=0.02)

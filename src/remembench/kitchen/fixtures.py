@@ -93,8 +93,8 @@ class LeverKnob(Fixture):
     pos: tuple[float, float, float]
     length: float = 0.07
     rgba: tuple = DARK_RGBA
-    on_threshold: float = 0.4
-    max_angle: float = 0.8
+    on_threshold: float = 0.3
+    max_angle: float = 0.6
     _adr: int = field(default=-1, init=False, repr=False)
 
     def build(self, worldbody):
@@ -102,10 +102,11 @@ class LeverKnob(Fixture):
                  (0.02, 0.025, 0.006), STEEL_RGBA)
         lever = mjcf.body(worldbody, f"{self.name}_lever", pos=(self.pos[0], self.pos[1], self.pos[2] + 0.014))
         mjcf.inertial(lever, 0.05, (0.01, 0.01, self.length / 2), pos=(0, 0, self.length / 2))
-        mjcf.joint(lever, f"{self.name}_joint", "hinge", (1, 0, 0), (0.0, self.max_angle), damping=0.05,
-                   frictionloss=0.15, armature=0.001)
-        mjcf.geom(lever, f"{self.name}_handle", "capsule", (0, 0, self.length / 2), (0.008, self.length / 2),
-                  self.rgba)
+        mjcf.joint(lever, f"{self.name}_joint", "hinge", (1, 0, 0), (0.0, self.max_angle), damping=0.01,
+                   frictionloss=0.02, armature=0.001)  # light: the OSC pushes with only a few N; rests on its limits
+        # the capsule's rounded end clears the mount by 2 mm: overlapping parts would rub (a hidden brake)
+        mjcf.geom(lever, f"{self.name}_handle", "capsule", (0, 0, 0.01 + self.length / 2),
+                  (0.008, self.length / 2 - 0.008), self.rgba)
 
     def bind(self, sim):
         self._adr = self._qpos_adr(sim, f"{self.name}_joint")
@@ -121,7 +122,7 @@ class LeverKnob(Fixture):
 
     def tip_pos(self, sim) -> np.ndarray:
         """World position of the lever's top (where a finger pushes it)."""
-        return sim.data.get_body_xpos(f"{self.name}_lever") + self._rot(self.angle(sim)) @ np.array([0, 0, self.length])
+        return sim.data.get_body_xpos(f"{self.name}_lever") + self._rot(self.angle(sim)) @ np.array([0, 0, self.length + 0.01])
 
     @staticmethod
     def _rot(a):

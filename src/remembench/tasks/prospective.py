@@ -9,6 +9,7 @@ from remembench.kitchen.objects import MEAT, VEGETABLES, kind
 from remembench.tasks.base import CONTROL_FREQ, EpisodeSpec, KitchenTaskEnv
 from remembench.tasks.layout import COUNTER_X, COUNTER_Y, TOP_Z
 
+DECISION_AFTER_S = 3.0  # the arm has settled beside the knob by then; the earliest window starts at 3.25 s
 PAN_COLORS = {"steel pan": (0.55, 0.57, 0.60, 1), "black pan": (0.10, 0.10, 0.11, 1), "copper pan": (0.72, 0.45, 0.25, 1)}
 
 
@@ -18,7 +19,7 @@ class CookingTaskEnv(KitchenTaskEnv):
     CATEGORY = "prospective"
     MEMORY_VARIABLE = "elapsed_time_since_on"
     # durations (s) per variant and the tolerance on each side of the target
-    DURATIONS = {"lite": (2.5, 4.0, 5.5), "full": (6.0, 12.0, 18.0)}
+    DURATIONS = {"lite": (4.0, 5.5, 7.0), "full": (8.0, 14.0, 20.0)}
     TOLERANCE = {"lite": 0.75, "full": 3.0}
 
     def build_scene(self):
@@ -129,7 +130,7 @@ class CookMeat(CookingTaskEnv):
     def decision_step(self):
         # burner on, arm parked beside the knob: nothing in view tells how long it has been on
         e = self.elapsed_steps(self.spec.params["burner"])
-        return e is not None and e >= CONTROL_FREQ and not self.periods[self.spec.params["burner"]]
+        return e is not None and e >= DECISION_AFTER_S * CONTROL_FREQ and not self.periods[self.spec.params["burner"]]
 
     def memory_class_now(self):
         e = self.elapsed_steps(self.spec.params["burner"])

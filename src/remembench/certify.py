@@ -1,0 +1,179 @@
+"""Memory certificates: ``remembench certify TASK --episodes N --json PATH``.
+
+A task is certified when
+  * the expert succeeds on >= 95% of seeded episodes,
+  * the memoryless expert (the same state machine, guessing its memory field at decision
+    steps) succeeds within 0.1 of chance (1/K for K values of the memory variable), and
+  * decision-step observations carry no information on the memory variable. Decision steps
+    are probed up to the moment the expert acts on its memory (after that the observation shows
+    the decision, not the memory). A leave-one-out
+    1-nearest-neighbour classifier on both cameras (downsampled) + proprio, trained on
+    class-balanced decision-step samples, does no better than chance plus a binomial margin.
+    Paired episodes (same seed, different memory values) also report the mean pixel
+    difference of their first decision-step frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from remembench.env import PROPRIO_KEYS
+from remembench.kitchen.cameras import IMAGE_KEYS
+
+EXPERT_TARGET = 0.95
+MEMORYLESS_TOLERANCE = 0.10
+PROBE_EVERY = 4  # sample every 4th decision step for the probe
+# The probe sees observations with noise like the policies' training augmentation: proprio noise
+# std 5e-3 (the paper's recipe) and pixel noise std 0.02 on the 4x-downsampled images. Contact creep
+# and sub-pixel jitter of a resting arm (physics, not task information) drown in it; an arm or an
+# object a few millimetres elsewhere does not.
+PROPRIO_NOISE = 5e-3
+PIXEL_NOISE = 0.02
+
+
+def _features(images: dict, obs: dict, rng: np.random.Generator | None = None) -> np.ndarray:
+    parts = []
+    for key in IMAGE_KEYS:
+        img = images[key].astype(np.float32) / 255.0
+        h, w, _ = img.shape
+        f = 4 if h % 4 == 0 and w % 4 == 0 else 1
+        small = img.reshape(h // f, f, w // f, f, 3).mean(axis=(1, 3)).ravel()
+        if rng is not None:
+            small = small + rng.normal(0, PIXEL_NOISE, small.shape)
+        parts.append(small)
+    proprio = np.concatenate([np.ravel(obs[k]) for k in PROPRIO_KEYS]).astype(np.float64)
+    if rng is not None:
+        proprio = proprio + rng.normal(0, PROPRIO_NOISE, proprio.shape)
+    parts.append(proprio)
+    return np.concatenate(parts).astype(np.float32)
+
+
+def loo_1nn_balanced_accuracy(x: np.ndarray, y: np.ndarray, rng: np.random.Generator) -> float:
+    """Leave-one-out 1-NN, ties broken at random, scored as mean per-class recall."""
+    d = ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d, np.inf)
+    pred = np.empty(len(y), dtype=int)
+    for i in range(len(y)):
+        best = np.flatnonzero(d[i] <= d[i].min() + 1e-9)
+        pred[i] = y[rng.choice(best)]
+    return float(np.mean([np.mean(pred[y == c] == c) for c in np.unique(y)]))
+
+
+def decision_probe(task: str, variant: str, episodes: int, seed: int = 10_000, camera_size: int = 128) -> dict:
+    """Collect class-balanced decision-step observations from expert episodes and probe them."""
+    from remembench.registry import make
+    from remembench.rollout import run_expert_episode
+
+    env = make(task, variant, render=False, camera_size=camera_size)
+    k = env.unwrapped.sim_env.num_choices
+    samples: dict[int, list] = {c: [] for c in range(k)}
+    first_frames: dict[int, dict] = {}
+
+    def on_decision(e, obs, info):
+        if info["memory_class"] is None:
+            return
+        state["n"] += 1
+        if state["n"] % PROBE_EVERY != 1 and state["first"] is not None:
+            return
+        images = e.unwrapped.render_cameras()
+        if state["first"] is None:
+            state["first"] = images
+        samples[int(info["memory_class"])].append(_features(images, obs, noise_rng))
+
+    noise_rng = np.random.default_rng(seed + 1)
+    pixel_diffs = []
+    pairs = max(1, episodes // k)
+    for p in range(pairs):
+        firsts = []
+        for c in range(k):
+            state = {"n": 0, "first": None}
+            run_expert_episode(env, seed=seed + p, memory_class=c, on_decision=on_decision)
+            if state["first"] is not None:
+                firsts.append(state["first"])
+        for a in range(len(firsts)):
+            for b in range(a + 1, len(firsts)):
+                pixel_diffs.append(float(np.mean([np.abs(firsts[a][key].astype(float) - firsts[b][key]).mean()
+                                                  for key in IMAGE_KEYS])))
+    env.close()
+    rng = np.random.default_rng(seed)
+    counts = {c: len(v) for c, v in samples.items()}
+    present = [c for c in samples if samples[c]]
+    if len(present) < 2:
+        return {"informative": False, "samples_per_class": counts, "accuracy": None, "threshold": None,
+                "mean_paired_pixel_diff": float(np.mean(pixel_diffs)) if pixel_diffs else None,
+                "note": "fewer than two memory classes reached decision steps"}
+    n = min(len(samples[c]) for c in present)
+    xs, ys = [], []
+    for c in present:
+        idx = rng.choice(len(samples[c]), size=n, replace=False)
+        xs += [samples[c][i] for i in idx]
+        ys += [c] * n
+    x, y = np.stack(xs), np.array(ys)
+    acc = loo_1nn_balanced_accuracy(x, y, rng)
+    chance = 1.0 / len(present)
+    threshold = chance + max(0.1, 2 * np.sqrt(chance * (1 - chance) / len(y)))
+    return {"informative": bool(acc > threshold), "accuracy": acc, "threshold": float(threshold),
+            "samples_per_class": counts, "balanced_samples": int(len(y)),
+            "mean_paired_pixel_diff": float(np.mean(pixel_diffs)) if pixel_diffs else None}
+
+
+def certify(task: str, variant: str = "lite", episodes: int = 50, seed: int = 0, probe_episodes: int | None = None,
+            progress: bool = False) -> dict:
+    from remembench.registry import make
+    from remembench.rollout import run_expert_episode
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    t0 = time.perf_counter()
+    env = make(task, variant, render=False)
+    chance = float(env.unwrapped.sim_env.chance_level())
+    results = {}
+    for label, memoryless in (("expert", False), ("memoryless", True)):
+        runs = [run_expert_episode(env, seed=seed + i, memoryless=memoryless) for i in range(episodes)]
+        results[label] = runs
+        if progress:
+            print(f"{task}-{variant} {label}: {np.mean([r.success for r in runs]):.3f}", flush=True)
+    env.close()
+    probe = decision_probe(task, variant, probe_episodes or max(2 * env.unwrapped.sim_env.num_choices, min(episodes, 24)))
+    expert = float(np.mean([r.success for r in results["expert"]]))
+    memoryless = float(np.mean([r.success for r in results["memoryless"]]))
+    cert = {
+        "task": task, "variant": variant, "episodes": episodes,
+        "expert_success": expert, "memoryless_success": memoryless, "chance": chance,
+        "decision_obs_informative": probe["informative"],
+        "passed": bool(expert >= EXPERT_TARGET and abs(memoryless - chance) <= MEMORYLESS_TOLERANCE
+                       and not probe["informative"]),
+        "expert_mean_steps": float(np.mean([r.steps for r in results["expert"]])),
+        "expert_mean_seconds": float(np.mean([r.seconds for r in results["expert"]])),
+        "decision_probe": probe, "seed": seed, "wall_seconds": time.perf_counter() - t0,
+    }
+    return cert
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("task", help="task name (see `remembench list`) or 'all'")
+    parser.add_argument("--variant", default="lite", choices=["lite", "full"])
+    parser.add_argument("--episodes", type=int, default=50, help="episodes for expert and memoryless expert each")
+    parser.add_argument("--seed", type=int, default=0, help="first episode seed")
+    parser.add_argument("--probe-episodes", type=int, default=None, help="episodes for the decision-observation probe")
+    parser.add_argument("--json", type=Path, default=None, help="write the certificate(s) here")
+
+
+def run(args) -> int:
+    from remembench.registry import available_tasks
+
+    tasks = available_tasks() if args.task == "all" else [args.task]
+    certs = []
+    for task in tasks:
+        cert = certify(task, args.variant, args.episodes, args.seed, args.probe_episodes, progress=True)
+        certs.append(cert)
+        print(json.dumps({k: v for k, v in cert.items() if k != "decision_probe"}, indent=None), flush=True)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(certs[0] if len(certs) == 1 else certs, indent=2))
+    return 0 if all(c["passed"] for c in certs) else 1

@@ -1,0 +1,184 @@
+"""ReMemBench environments: registry, options, observations, determinism, bad input, fixture state readers."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import remembench
+from _remembench_helpers import LITE_TASKS, cached_env
+
+
+def test_available_tasks_are_registered_with_gymnasium():
+    assert "CookMeat" in LITE_TASKS and "WashAndReturnToContainer" in LITE_TASKS
+    for task in LITE_TASKS:
+        for variant in remembench.VARIANTS:
+            assert f"remembench/{task}-{variant}-v0" in gym.registry
+
+
+def test_unknown_task_lists_available_ones():
+    with pytest.raises(ValueError, match="available tasks: .*CookMeat"):
+        remembench.make("CookSoup")
+    with pytest.raises(ValueError, match="CookMeat"):
+        remembench.make("remembench/CookSoup-lite-v0")
+
+
+@pytest.mark.parametrize("options, key", [({"camera_size": 0}, "camera_size"), ({"camera_size": "big"}, "camera_size"),
+                                          ({"render": "yes"}, "render"), ({"horizon": -3}, "horizon"),
+                                          ({"colour": 1}, "colour")])
+def test_invalid_options_fail_at_make_time(options, key):
+    with pytest.raises(ValueError, match=key):
+        remembench.make("CookMeat", "lite", **options)
+
+
+def test_unknown_variant_fails():
+    with pytest.raises(ValueError, match="variant"):
+        remembench.make("CookMeat", "medium")
+
+
+def test_gym_make_and_observation_contract():
+    env = gym.make("remembench/CookMeat-lite-v0", camera_size=64)
+    obs, info = env.reset(seed=0)
+    assert env.unwrapped.action_dim == 11 and env.action_space.shape == (11,)
+    for key in remembench.IMAGE_KEYS:
+        assert obs[key].shape == (64, 64, 3) and obs[key].dtype == np.uint8
+        assert obs[key].std() > 5  # a real picture, not a blank frame
+    for key in remembench.PROPRIO_KEYS:
+        assert obs[key].dtype == np.float32
+    assert isinstance(obs["instruction"], str) and "seconds" in obs["instruction"]
+    assert obs in env.observation_space
+    for field in ("success", "task", "variant", "memory_variable", "memory_value", "cue_window", "decision_step",
+                  "privileged"):
+        assert field in info
+    assert info["task"] == "CookMeat" and info["variant"] == "lite"
+    meta = env.unwrapped.ep_meta()
+    assert meta["instruction"] == obs["instruction"] and meta["memory_variable"] == "elapsed_time_since_on"
+    assert env.unwrapped.env_args()["env_name"] == "remembench/CookMeat-lite-v0"
+    assert "<mujoco" in env.unwrapped.model_xml()[:200]
+    env.close()
+
+
+def test_render_false_has_no_image_keys():
+    env = cached_env("CookMeat")
+    obs, _ = env.reset(seed=1)
+    assert not any(k in obs for k in remembench.IMAGE_KEYS)
+    assert obs in env.observation_space
+
+
+@pytest.mark.parametrize("task", LITE_TASKS)
+def test_reset_is_deterministic_per_seed(task):
+    env = cached_env(task, render=True)
+    obs_a, info_a = env.reset(seed=7)
+    state_a = env.unwrapped.get_state()
+    for _ in range(3):
+        env.step(np.zeros(11, np.float32))
+    obs_b, info_b = env.reset(seed=8)
+    obs_c, info_c = env.reset(seed=7)
+    assert obs_a["instruction"] == obs_c["instruction"] and info_a["params"] == info_c["params"]
+    np.testing.assert_array_equal(state_a, env.unwrapped.get_state())
+    for key in remembench.IMAGE_KEYS:
+        np.testing.assert_array_equal(obs_a[key], obs_c[key])
+    different = (info_a["params"] != info_b["params"]) or not np.array_equal(state_a, env.unwrapped.get_state())
+    assert different or obs_a["instruction"] != obs_b["instruction"]
+
+
+def test_same_seed_gives_same_frames_after_steps():
+    env = cached_env("WashAndReturnToContainer", render=True)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.5, 0.5, (15, 11)).astype(np.float32)
+    runs = []
+    for _ in range(2):
+        obs, _ = env.reset(seed=3)
+        for a in actions:
+            obs, *_ = env.step(a)
+        runs.append(obs)
+    for key in remembench.IMAGE_KEYS + remembench.PROPRIO_KEYS:
+        np.testing.assert_array_equal(runs[0][key], runs[1][key])
+
+
+@pytest.mark.parametrize("task", LITE_TASKS)
+def test_gymnasium_env_checker_passes(task):
+    from gymnasium.utils.env_checker import check_env
+
+    env = cached_env(task, render=True)
+    check_env(env, skip_render_check=True)
+
+
+@pytest.mark.parametrize("bad, match", [(np.zeros(7), "shape"), (np.zeros((1, 11)), "shape"),
+                                        (np.full(11, np.nan), "NaN"), (np.r_[np.zeros(10), np.inf], "NaN/inf")])
+def test_bad_actions_are_rejected_and_env_stays_usable(bad, match):
+    env = cached_env("CookMeat")
+    env.reset(seed=0)
+    before = env.unwrapped.get_state()
+    with pytest.raises(ValueError, match=match):
+        env.step(bad)
+    np.testing.assert_array_equal(before, env.unwrapped.get_state())
+    obs, r, term, trunc, info = env.step(np.zeros(11, np.float32))
+    assert np.all(np.isfinite(obs["robot0_eef_pos"]))
+
+
+def test_set_state_restores_the_scene():
+    env = cached_env("CookMeat")
+    env.reset(seed=2)
+    for _ in range(5):
+        env.step(np.r_[0.3, 0, -0.2, np.zeros(8)].astype(np.float32))
+    s = env.unwrapped.get_state()
+    env.unwrapped.sim_env.sim.forward()  # after mj_step, positions lag the integrated state by one step
+    eef = env.unwrapped.sim_env.sim.data.get_site_xpos("gripper0_right_grip_site").copy()
+    for _ in range(5):
+        env.step(np.r_[-0.5, 0.5, 0.5, np.zeros(8)].astype(np.float32))
+    env.unwrapped.set_state(s)
+    np.testing.assert_allclose(env.unwrapped.sim_env.sim.data.get_site_xpos("gripper0_right_grip_site"), eef)
+    with pytest.raises(ValueError, match="shape"):
+        env.unwrapped.set_state(s[:-1])
+
+
+def test_reset_memory_class_option_forces_the_memory_value():
+    env = cached_env("WashAndReturnToContainer")
+    for c in (0, 1):
+        _, info = env.reset(seed=5, options={"memory_class": c})
+        assert info["params"]["saucer"] == c and info["cue_window"]
+    with pytest.raises(ValueError, match="memory_class"):
+        env.reset(seed=5, options={"memory_class": 9})
+
+
+# ----- fixture state readers agree with their joints -----
+
+def test_stove_knob_state_follows_its_joint():
+    env = cached_env("CookMeat")
+    env.reset(seed=0)
+    e = env.unwrapped.sim_env
+    knob = e.stove.knobs[0]
+    for angle, on in ((0.0, False), (0.1, False), (knob.on_threshold + 0.05, True), (knob.max_angle, True)):
+        knob.set_angle(e.sim, angle)
+        e.sim.forward()
+        assert knob.is_on(e.sim) == on
+        assert e.fixture_states()["burner0_on"] == on
+        assert abs(e.sim.data.qpos[e.sim.model.get_joint_qpos_addr("stove_knob0_joint")] - angle) < 1e-12
+        e.update_fixture_visuals()
+        flame = e.sim.model.geom_rgba[e.sim.model.geom_name2id("stove_burner0_flame"), 3]
+        assert (flame > 0) == on
+
+
+def test_sink_water_follows_faucet_lever():
+    env = cached_env("WashAndReturnToContainer")
+    env.reset(seed=0)
+    e = env.unwrapped.sim_env
+    assert e.sink.water_on(e.sim)  # these tasks start with the water running
+    e.sink.lever.set_angle(e.sim, 0.0)
+    e.sim.forward()
+    assert not e.fixture_states()["water_on"]
+
+
+def test_knob_turns_on_when_pushed_and_stays():
+    env = cached_env("CookMeat")
+    env.reset(seed=0)
+    e = env.unwrapped.sim_env
+    knob = e.stove.knobs[e.spec.params["burner"]]
+    assert not knob.is_on(e.sim)
+    knob.set_angle(e.sim, knob.max_angle)
+    e.sim.forward()
+    for _ in range(20):  # no detent: a lever at its limit rests there
+        env.step(np.zeros(11, np.float32))
+    assert knob.is_on(e.sim)

@@ -1,0 +1,72 @@
+"""Scripted experts: they solve each lite task, and the memoryless expert differs only by guessing."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+import remembench
+from _remembench_helpers import LITE_TASKS, cached_env
+from remembench.rollout import run_expert_episode
+
+
+@pytest.mark.parametrize("task", LITE_TASKS)
+def test_expert_solves_lite_task_on_a_few_seeds(task):
+    env = cached_env(task)
+    for seed in (0, 1, 2):
+        t0 = time.perf_counter()
+        res = run_expert_episode(env, seed=seed)
+        assert res.success, f"{task} seed {seed}: expert failed after {res.steps} steps"
+        assert res.steps < env.unwrapped.horizon
+    assert time.perf_counter() - t0 < 30  # lite expert episodes are short (target < 10 s on a quiet core)
+
+
+@pytest.mark.parametrize("task", ["CookMeat", "WashAndReturnToContainer"])
+def test_expert_with_action_noise_still_succeeds(task):
+    env = cached_env(task)
+    assert run_expert_episode(env, seed=4, noise=0.05).success
+
+
+def test_expert_memory_field_holds_the_cue():
+    env = cached_env("WashAndReturnToContainer")
+    obs, info = env.reset(seed=11, options={"memory_class": 1})
+    expert = remembench.make_expert(env)
+    expert.reset(obs, info)
+    obs, *_ = env.step(expert.act(obs, info))
+    assert expert.memory == 1  # which saucer, remembered during the cue window
+
+
+def test_memoryless_expert_fails_when_its_guess_is_wrong():
+    # the same episode, memoryless: whenever its guess differs from the truth, the episode fails
+    env = cached_env("WashAndReturnToContainer")
+    outcomes = []
+    for seed in range(4):
+        obs, info = env.reset(seed=seed)
+        expert = remembench.make_expert(env, memoryless=True, seed=seed)
+        expert.reset(obs, info)
+        for _ in range(env.unwrapped.horizon):
+            obs, _, term, trunc, info = env.step(expert.act(obs, info))
+            if term or trunc:
+                break
+        assert expert.guessed
+        outcomes.append((expert.memory == info["params"]["saucer"], info["success"]))
+    for right_guess, success in outcomes:
+        assert right_guess == success
+
+
+def test_make_expert_rejects_foreign_envs():
+    import gymnasium as gym
+
+    with pytest.raises(ValueError, match="ReMemBench"):
+        remembench.make_expert(gym.make("CartPole-v1"))
+
+
+def test_expert_actions_have_the_env_action_shape():
+    env = cached_env("CookMeat")
+    obs, info = env.reset(seed=0)
+    expert = remembench.make_expert(env)
+    expert.reset(obs, info)
+    a = expert.act(obs, info)
+    assert a.shape == (11,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
