@@ -16,6 +16,7 @@ A task is certified when
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import time
 from pathlib import Path
@@ -71,7 +72,7 @@ def decision_probe(task: str, variant: str, episodes: int, seed: int = 10_000, c
 
     env = make(task, variant, render=False, camera_size=camera_size)
     k = env.unwrapped.sim_env.num_choices
-    samples: dict[int, list] = {c: [] for c in range(k)}
+    samples: dict[int, list] = collections.defaultdict(list)  # memory class at the decision step -> features
     first_frames: dict[int, dict] = {}
 
     def on_decision(e, obs, info):
@@ -101,7 +102,7 @@ def decision_probe(task: str, variant: str, episodes: int, seed: int = 10_000, c
                                                   for key in IMAGE_KEYS])))
     env.close()
     rng = np.random.default_rng(seed)
-    counts = {c: len(v) for c, v in samples.items()}
+    counts = {c: len(v) for c, v in sorted(samples.items())}
     present = [c for c in samples if samples[c]]
     if len(present) < 2:
         return {"informative": False, "samples_per_class": counts, "accuracy": None, "threshold": None,

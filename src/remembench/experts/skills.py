@@ -49,7 +49,7 @@ class Skills:
         return np.array(self.env.sim.data.get_site_xmat("robot0_right_center")).reshape(3, 3)
 
     # --- action building ---
-    def action_toward(self, target, gain: float = 30.0, max_speed: float = 0.6) -> np.ndarray:
+    def action_toward(self, target, gain: float = 30.0, max_speed: float = 1.0) -> np.ndarray:
         a = np.zeros(self.action_dim, dtype=np.float32)
         err = np.asarray(target, float) - self.eef_pos()
         step = np.clip(gain * err * 1.0, -max_speed, max_speed)  # in units of POS_SCALE per step
@@ -65,7 +65,7 @@ class Skills:
         return self.action_toward(self.eef_pos() if target is None else target)
 
     # --- skills ---
-    def move(self, target, tol: float = 0.008, budget: int = 80, max_speed: float = 0.6,
+    def move(self, target, tol: float = 0.008, budget: int = 80, max_speed: float = 1.0,
              until=None) -> Iterator[np.ndarray]:
         """Go to ``target``; stop early when the optional predicate ``until()`` holds (e.g. a lever flipped)."""
         target = np.asarray(target, float)

@@ -135,3 +135,110 @@ class CookMeat(CookingTaskEnv):
     def memory_class_now(self):
         e = self.elapsed_steps(self.spec.params["burner"])
         return None if e is None else self.duration_class(e)
+
+
+class CookMeatAndVegetable(CookingTaskEnv):
+    """Burner on; after d1 put the vegetable into the pan; d2 after that, burner off."""
+
+    TASK = "CookMeatAndVegetable"
+    MEMORY_VARIABLE = "elapsed_times"
+    HORIZONS = {"lite": 360, "full": 1400}
+    DESCRIPTION = "Turn the burner on, add the vegetable after d1 seconds, turn the burner off d2 seconds later."
+    ADD_DELAYS = {"lite": (6.0, 7.5), "full": (10.0, 16.0)}
+    OFF_DELAYS = {"lite": (4.0, 5.5), "full": (8.0, 14.0)}
+    # the vegetable waits beside the pan's burner, on the counter toward the robot or further out
+    VEG_SPOTS = {"lite": ((0.47, 0.30), (0.60, 0.33)), "full": ((0.47, 0.34), (0.62, 0.38))}
+    ADD_DECISION_AFTER_S = 5.0  # vegetable picked and held still over the pan by then
+    OFF_DECISION_AFTER_S = 3.0  # arm back beside the knob by then
+
+    def build_scene(self):
+        super().build_scene()
+        for v in VEGETABLES:
+            self.add_object(f"veg_{v}", kind(VEGETABLES, v), density=600)
+
+    @property
+    def num_choices(self):
+        return len(self.ADD_DELAYS[self.variant]) * len(self.OFF_DELAYS[self.variant])
+
+    @property
+    def veg(self) -> str:
+        return f"veg_{self.spec.params['vegetable']}"
+
+    def sample_episode(self, rng):
+        burner = int(rng.integers(2))
+        pan = str(rng.choice(list(PAN_COLORS)))
+        meat = str(rng.choice(list(MEAT)))
+        veg = str(rng.choice(list(VEGETABLES)))
+        n_off = len(self.OFF_DELAYS[self.variant])
+        ci = int(rng.integers(self.num_choices)) if self.forced_memory is None else int(self.forced_memory)
+        d1 = self.ADD_DELAYS[self.variant][ci // n_off]
+        d2 = self.OFF_DELAYS[self.variant][ci % n_off]
+        spot = int(rng.integers(2))
+        xy = np.array(self.VEG_SPOTS[self.variant][spot]) * [1, 1 if burner == 0 else -1] + rng.uniform(-0.01, 0.01, 2)
+        side = "left" if burner == 0 else "right"
+        instruction = (f"Turn on the {side} burner under the {pan} with the {meat}, add the {veg} to the pan after "
+                       f"{d1:g} seconds, then turn the burner off {d2:g} seconds after adding it.")
+        return EpisodeSpec(instruction, dict(burner=burner, pan=pan, meat=meat, vegetable=veg, add_delay_s=d1,
+                                             off_delay_s=d2, veg_xy=xy.tolist(), veg_spot=spot),
+                           memory_value=None, memory_class=ci)
+
+    def apply_episode(self, spec):
+        self._reset_burners()
+        self._place_pan(spec.params["burner"], spec.params["pan"], spec.params["meat"])
+        self.place_object(self.veg, spec.params["veg_xy"], TOP_Z, yaw=np.pi / 2)
+        self.added_at = None  # step when the vegetable came to rest in the pan
+
+    def veg_in_pan(self) -> bool:
+        p = self.object_pos(self.veg)
+        return self.pan.contains(p) and not self.gripper_holding(self.veg)
+
+    def task_step(self):
+        self._track_burners()
+        if self.added_at is None and self.veg_in_pan():
+            self.added_at = self.t
+
+    def is_success(self):
+        b = self.spec.params["burner"]
+        if self.added_at is None or self.on_since[b] is not None or not self.periods[b]:
+            return False
+        start, end = self.periods[b][0]
+        ok_add = abs((self.added_at - start) - self.spec.params["add_delay_s"] * CONTROL_FREQ) <= self.tol_steps
+        ok_off = abs((end - self.added_at) - self.spec.params["off_delay_s"] * CONTROL_FREQ) <= self.tol_steps
+        other_never_on = all(not self.periods[j] and self.on_since[j] is None for j in range(2) if j != b)
+        return ok_add and ok_off and other_never_on
+
+    def memory_now(self):
+        b = self.spec.params["burner"]
+        e = self.elapsed_steps(b)
+        since_add = None if self.added_at is None else (self.t - self.added_at) / CONTROL_FREQ
+        return {"since_on_s": None if e is None else e / CONTROL_FREQ, "since_added_s": since_add}
+
+    def _phase(self):
+        e = self.elapsed_steps(self.spec.params["burner"])
+        if e is None:
+            return None, None
+        if self.added_at is None:
+            return "add", e
+        return "off", self.t - self.added_at
+
+    def cue_window(self):
+        phase, e = self._phase()
+        return phase is not None and e <= 1
+
+    def decision_step(self):
+        phase, e = self._phase()
+        if phase == "add":
+            return e >= self.ADD_DECISION_AFTER_S * CONTROL_FREQ
+        if phase == "off":
+            return e >= self.OFF_DECISION_AFTER_S * CONTROL_FREQ
+        return False
+
+    def memory_class_now(self):
+        phase, e = self._phase()
+        if phase is None:
+            return None
+        delays = self.ADD_DELAYS[self.variant] if phase == "add" else self.OFF_DELAYS[self.variant]
+        return int(np.argmin([abs(e / CONTROL_FREQ - d) for d in delays]))
+
+    def chance_level(self):
+        return 1.0 / self.num_choices
