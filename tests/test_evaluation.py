@@ -111,3 +111,17 @@ def test_invalid_rollout_config():
         RolloutConfig(task="X", trials=0)
     with pytest.raises(ValueError, match="seeds"):
         RolloutConfig(task="X", seeds=())
+
+
+def test_scripted_expert_through_the_evaluator_reaches_expert_success(monkeypatch):
+    """The evaluator itself is right: the task's expert, driven through the same runner, succeeds."""
+    import prism.evaluation.runner as runner
+    from prism.evaluation.agents import ExpertAgent
+    from prism.evaluation.workers import EnvSpec
+
+    monkeypatch.setattr(runner, "EnvSpec", EnvSpec)  # the real remembench envs, not the fake
+    res = run_rollouts(ExpertAgent(), RolloutConfig(task="CookMeat", trials=3, num_envs=2, camera_size=32,
+                                                    video_trials=0), progress=False)
+    assert res.agent == "expert"
+    assert [t.error for t in res.trials] == [None] * 3
+    assert res.success_rate == 1.0

@@ -129,6 +129,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, help="demonstrations to collect (default 40; --smoke: 3)")
     p.add_argument("--trials", type=int, help="closed-loop trials per policy (default 20; --smoke: 2)")
     p.add_argument("--workers", type=int, default=2, help="collection processes")
+    p.add_argument("--encoder", help="frozen encoder id for the feature cache (default patch16)")
     p.add_argument("--out", type=Path, default=Path("outputs/quickstart"), help="output folder")
     p.add_argument("--json", type=Path, help="result file (default: <out>/result.json)")
     p.add_argument("--smoke", action="store_true", help="toy sizes: the whole path in a few minutes")
@@ -141,6 +142,8 @@ def run(args: argparse.Namespace) -> int:
         kw["episodes"] = args.episodes
     if args.trials:
         kw["eval_trials"] = args.trials
+    if args.encoder:
+        kw["encoder_id"] = args.encoder
     cfg = QuickstartConfig.smoke_test(**kw) if args.smoke else QuickstartConfig(**kw)
     cfg.train_overrides = [*cfg.train_overrides, *args.overrides]
     result = run_quickstart(cfg)
