@@ -84,7 +84,11 @@ def decision_probe(task: str, variant: str, episodes: int, seed: int = 10_000, c
         images = e.unwrapped.render_cameras()
         if state["first"] is None:
             state["first"] = images
-        samples[int(info["memory_class"])].append(_features(images, obs, noise_rng))
+        # a task with several decisions (two timers) reports (decision context, class): each context is
+        # probed on its own, since contexts look different by design (vegetable in hand vs in the pan)
+        mc = info["memory_class"]
+        context, cls = (mc if isinstance(mc, tuple) else (0, mc))
+        samples[(int(context), int(cls))].append(_features(images, obs, noise_rng))
 
     noise_rng = np.random.default_rng(seed + 1)
     pixel_diffs = []
@@ -102,11 +106,23 @@ def decision_probe(task: str, variant: str, episodes: int, seed: int = 10_000, c
                                                   for key in IMAGE_KEYS])))
     env.close()
     rng = np.random.default_rng(seed)
-    counts = {c: len(v) for c, v in sorted(samples.items())}
-    present = [c for c in samples if samples[c]]
+    paired = float(np.mean(pixel_diffs)) if pixel_diffs else None
+    contexts = sorted({ctx for ctx, _ in samples})
+    results = {ctx: _probe_context({c: v for (x, c), v in samples.items() if x == ctx}, rng) for ctx in contexts}
+    if not results:
+        return {"informative": False, "accuracy": None, "threshold": None, "samples_per_class": {},
+                "mean_paired_pixel_diff": paired, "note": "no decision steps reached"}
+    if len(results) == 1:
+        return {**results[contexts[0]], "mean_paired_pixel_diff": paired}
+    return {"informative": any(r["informative"] for r in results.values()),
+            "contexts": {str(c): r for c, r in results.items()}, "mean_paired_pixel_diff": paired}
+
+
+def _probe_context(samples: dict, rng: np.random.Generator) -> dict:
+    counts = {str(c): len(v) for c, v in sorted(samples.items())}
+    present = [c for c in sorted(samples) if samples[c]]
     if len(present) < 2:
         return {"informative": False, "samples_per_class": counts, "accuracy": None, "threshold": None,
-                "mean_paired_pixel_diff": float(np.mean(pixel_diffs)) if pixel_diffs else None,
                 "note": "fewer than two memory classes reached decision steps"}
     n = min(len(samples[c]) for c in present)
     xs, ys = [], []
@@ -119,8 +135,7 @@ def decision_probe(task: str, variant: str, episodes: int, seed: int = 10_000, c
     chance = 1.0 / len(present)
     threshold = chance + max(0.1, 2 * np.sqrt(chance * (1 - chance) / len(y)))
     return {"informative": bool(acc > threshold), "accuracy": acc, "threshold": float(threshold),
-            "samples_per_class": counts, "balanced_samples": int(len(y)),
-            "mean_paired_pixel_diff": float(np.mean(pixel_diffs)) if pixel_diffs else None}
+            "samples_per_class": counts, "balanced_samples": int(len(y))}
 
 
 def certify(task: str, variant: str = "lite", episodes: int = 50, seed: int = 0, probe_episodes: int | None = None,

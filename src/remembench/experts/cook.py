@@ -94,7 +94,6 @@ class CookMeatAndVegetableExpert(CookMeatExpert):
                 self.commit()
                 break
             yield sk.hold(over)
-        self.committed = False  # the second timer is a fresh decision
         yield from sk.move(pan + [0, 0, 0.05], tol=0.01, max_speed=0.6)
         yield from sk.set_gripper(-1.0, steps=6)
         for _ in range(10):
@@ -103,6 +102,7 @@ class CookMeatAndVegetableExpert(CookMeatExpert):
             yield sk.hold()
         self.memory = dict(self.memory, added=env.added_at if env.added_at is not None else env.t)
         self.guessed = False
+        self.committed = False  # the vegetable is in: the second timer is a fresh decision
         yield from sk.move(sk.eef_pos() + [0, 0, 0.06], tol=0.02)
         yield from self._wait_and_switch_off(knob, env.spec.params["off_delay_s"] * CONTROL_FREQ, since="added")
 

@@ -14,6 +14,7 @@ import numpy as np
 POS_SCALE = 0.05  # metres per unit action (OSC output_max)
 ROT_SCALE = 0.5  # radians per unit action
 GRIPPER_OPEN, GRIPPER_CLOSED = -1.0, 1.0
+STALL_STEPS, STALL_RADIUS, STALL_MOTION = 6, 0.04, 0.0015
 
 
 def _axis_angle(R: np.ndarray) -> np.ndarray:
@@ -69,10 +70,17 @@ class Skills:
              until=None) -> Iterator[np.ndarray]:
         """Go to ``target``; stop early when the optional predicate ``until()`` holds (e.g. a lever flipped)."""
         target = np.asarray(target, float)
-        for _ in range(budget):
-            if np.linalg.norm(target - self.eef_pos()) < tol and self.rot_error() < 0.05:
+        recent = []
+        for k in range(budget):
+            pos = self.eef_pos()
+            if np.linalg.norm(target - pos) < tol and self.rot_error() < 0.05:
                 return
             if until is not None and until():
+                return
+            # blocked a little short of the goal (fingers on a drawer bottom, an object on the sink floor)
+            recent = (recent + [pos])[-STALL_STEPS:]
+            if (k >= STALL_STEPS and np.linalg.norm(target - pos) < STALL_RADIUS
+                    and np.ptp(np.array(recent), axis=0).max() < STALL_MOTION):
                 return
             yield self.action_toward(target, max_speed=max_speed)
 

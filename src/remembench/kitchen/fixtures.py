@@ -264,7 +264,7 @@ class DrawerUnit(Fixture):
     name: str
     center: tuple[float, float]
     num_drawers: int = 3
-    drawer_width: float = 0.13
+    drawer_width: float = 0.14
     inner_depth: float = 0.16
     inner_height: float = 0.07
     top_z: float = 0.90
@@ -304,12 +304,13 @@ class DrawerUnit(Fixture):
             for s, tag in ((1, "l"), (-1, "r")):
                 mjcf.box(dr, f"{self.name}_drawer{i}_side{tag}", (0, s * (w / 2 - 0.004), h / 2), (d / 2, 0.003, h / 2),
                          rgba)
-            # a bar handle standing off the front, thin enough for the gripper to close around
-            hb = -d / 2 - 2 * t - 0.035
+            # a bar handle standing 5 cm off the front: closed fingers hook behind it to pull
+            hb = -d / 2 - 2 * t - 0.05
             mjcf.box(dr, f"{self.name}_drawer{i}_handle", (hb, 0, h / 2 + 0.01), (0.006, 0.035, 0.006), STEEL_RGBA)
+            face = -d / 2 - 2 * t  # outer face of the front panel
             for s in (1, -1):
-                mjcf.box(dr, f"{self.name}_drawer{i}_hpost{s}", (hb / 2 - t, s * 0.03, h / 2 + 0.01),
-                         (abs(hb) / 2 - t, 0.004, 0.004), STEEL_RGBA)
+                mjcf.box(dr, f"{self.name}_drawer{i}_hpost{s}", ((face + hb) / 2, s * 0.03, h / 2 + 0.01),
+                         ((face - hb) / 2, 0.004, 0.004), STEEL_RGBA)
 
     def bind(self, sim):
         self._adrs = [self._qpos_adr(sim, f"{self.name}_drawer{i}_joint") for i in range(self.num_drawers)]

@@ -27,10 +27,10 @@ BREAD = {
     "breadstick": ("box", (0.05, 0.012, 0.012), (0.85, 0.65, 0.35, 1)),
     "baguette": ("box", (0.05, 0.014, 0.014), (0.75, 0.50, 0.25, 1)),
 }
-BOTTLES = {
-    "olive oil": ("cylinder", (0.022, 0.045), (0.45, 0.55, 0.10, 1)),
-    "vinegar": ("cylinder", (0.022, 0.045), (0.55, 0.15, 0.20, 1)),
-    "soy sauce": ("cylinder", (0.022, 0.045), (0.20, 0.12, 0.08, 1)),
+BOTTLES = {  # "bottle": a cylinder lying on its side (axis along x), so it fits a drawer and a top-down grasp
+    "olive oil": ("bottle", (0.021, 0.045), (0.45, 0.55, 0.10, 1)),
+    "vinegar": ("bottle", (0.021, 0.045), (0.55, 0.15, 0.20, 1)),
+    "soy sauce": ("bottle", (0.021, 0.045), (0.20, 0.12, 0.08, 1)),
 }
 
 
@@ -44,7 +44,7 @@ class ObjectKind:
     def half_height(self) -> float:
         if self.shape == "box":
             return self.half_size[2]
-        if self.shape == "capsule":  # lying along y after the task's quaternion
+        if self.shape in ("capsule", "bottle"):  # lying on their side after lying_quat
             return self.half_size[0]
         return self.half_size[1]
 
@@ -63,7 +63,7 @@ def make_object(name: str, k: ObjectKind, density: float = 600.0):
         return BoxObject(size=list(k.half_size), **common)
     if k.shape == "capsule":
         return CapsuleObject(size=list(k.half_size), **common)
-    if k.shape == "cylinder":
+    if k.shape in ("cylinder", "bottle"):
         return CylinderObject(size=list(k.half_size), **common)
     raise ValueError(f"unknown shape {k.shape!r}")
 
@@ -72,4 +72,6 @@ def lying_quat(shape: str) -> np.ndarray:
     """Capsules and cylinders lie on their side (axis along y) so a top-down grasp closes on them."""
     if shape == "capsule":
         return np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])  # wxyz, 90 deg about x
+    if shape == "bottle":
+        return np.array([np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0])  # 90 deg about y: axis along x
     return np.array([1.0, 0, 0, 0])

@@ -238,7 +238,8 @@ class CookMeatAndVegetable(CookingTaskEnv):
         if phase is None:
             return None
         delays = self.ADD_DELAYS[self.variant] if phase == "add" else self.OFF_DELAYS[self.variant]
-        return int(np.argmin([abs(e / CONTROL_FREQ - d) for d in delays]))
+        # (decision context, class): which timer is running, and which of its delays it is nearest to
+        return (0 if phase == "add" else 1), int(np.argmin([abs(e / CONTROL_FREQ - d) for d in delays]))
 
     def chance_level(self):
         return 1.0 / self.num_choices

@@ -1,0 +1,90 @@
+"""Experts for the spatial tasks: remember which drawer holds the item, close all, reopen the right one."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from remembench.experts.base import Expert
+from remembench.experts.skills import GRIPPER_CLOSED
+from remembench.tasks.layout import TOP_Z
+
+CARRY_Z = TOP_Z + 0.17  # above the drawer unit's top (0.105 m high)
+
+
+class _DrawerExpert(Expert):
+    def close_drawer(self, i: int):
+        """Push drawer i shut by its handle."""
+        env, sk = self.env, self.skills
+        dr = env.drawers
+        h = dr.handle_pos(env.sim, i)
+        sk.gripper = GRIPPER_CLOSED
+        front = np.array([h[0] - 0.04, h[1], h[2] + 0.005])
+        yield from sk.move([front[0], front[1], CARRY_Z - 0.05], tol=0.02)
+        yield from sk.move(front, tol=0.01)
+        closed_x = h[0] + dr.opening(env.sim, i)
+        yield from sk.move([closed_x + 0.005, h[1], front[2]], tol=0.01, budget=50,
+                           until=lambda: dr.opening(env.sim, i) < 0.004)
+        yield from sk.move(sk.eef_pos() + [-0.05, 0, 0.0], tol=0.015, budget=20)
+
+    def open_drawer(self, i: int):
+        """Hook the closed fingers behind the handle bar and pull."""
+        env, sk = self.env, self.skills
+        dr = env.drawers
+        h = dr.handle_pos(env.sim, i)
+        sk.gripper = GRIPPER_CLOSED
+        gap = np.array([h[0] + 0.027, h[1], h[2]])  # between the bar and the drawer front
+        yield from sk.move([gap[0], gap[1], CARRY_Z - 0.04], tol=0.015)
+        yield from sk.move(gap + [0, 0, 0.005], tol=0.006, max_speed=0.5)
+        yield from sk.move(gap + [-env.OPEN - 0.02, 0, 0.005], tol=0.01, budget=60, max_speed=0.5,
+                           until=lambda: dr.opening(env.sim, i) > env.OPEN - 0.008)
+        yield from sk.move(sk.eef_pos() + [0, 0, 0.06], tol=0.02)
+
+    def close_all(self):
+        # always the same order, so the arm ends in the same pose whatever the memory value
+        for i in range(self.env.drawers.num_drawers):
+            yield from self.close_drawer(i)
+
+    def guess(self):
+        return int(self.rng.integers(self.env.num_choices))
+
+
+class RetrieveFruitExpert(_DrawerExpert):
+    """Memory: the drawer the fruit was seen in."""
+
+    def plan(self):
+        env, sk = self.env, self.skills
+        self.remember(env.item_drawer(env.item))
+        yield from self.close_all()
+        while not env.decision_step():
+            yield sk.hold()
+        drawer = self.recall()
+        yield from self.open_drawer(drawer)
+        # pick whatever is in that drawer (the memoryless expert may find it empty)
+        c = env.drawers.inside_pos(env.sim, drawer)
+        p = self.obj_pos(env.item)
+        target = p if env.drawers.contains(env.sim, drawer, p) else c + [0, 0, 0.02]
+        yield from sk.pick(target, CARRY_Z)
+        s = env.sink
+        yield from sk.move([s.center[0], s.center[1], CARRY_Z], tol=0.02)
+        # the hand is wider than the small sink: let go just below the counter top, the item drops in
+        yield from sk.place([s.center[0], s.center[1], TOP_Z - 0.02], CARRY_Z, release_dz=0.0)
+
+
+class RetrieveOilExpert(_DrawerExpert):
+    """Memory: the drawer that holds the named bottle."""
+
+    def plan(self):
+        env, sk = self.env, self.skills
+        self.remember(env.item_drawer(env.item))
+        yield from self.close_all()
+        while not env.decision_step():
+            yield sk.hold()
+        drawer = self.recall()
+        yield from self.open_drawer(drawer)
+        c = env.drawers.inside_pos(env.sim, drawer)
+        # take out whatever lies in that drawer: the memoryless expert may bring the wrong bottle
+        names = [n for n in env.objects if env.drawers.contains(env.sim, drawer, self.obj_pos(n))]
+        target = self.obj_pos(names[0]) if names else c + [0, 0, 0.02]
+        yield from sk.pick(target, CARRY_Z)
+        for _ in range(10):
+            yield sk.hold()
