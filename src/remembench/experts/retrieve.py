@@ -22,8 +22,9 @@ class _DrawerExpert(Expert):
         yield from sk.move([front[0], front[1], CARRY_Z - 0.05], tol=0.02)
         yield from sk.move(front, tol=0.01)
         closed_x = h[0] + dr.opening(env.sim, i)
-        yield from sk.move([closed_x + 0.005, h[1], front[2]], tol=0.01, budget=50,
-                           until=lambda: dr.opening(env.sim, i) < 0.004)
+        # all the way to the stop, so every drawer front ends in the same place whatever is inside
+        yield from sk.move([closed_x + 0.01, h[1], front[2]], tol=0.004, budget=50,
+                           until=lambda: dr.opening(env.sim, i) < 0.0005)
         yield from sk.move(sk.eef_pos() + [-0.05, 0, 0.0], tol=0.015, budget=20)
 
     def open_drawer(self, i: int):

@@ -20,7 +20,7 @@ MEAT = {
     "chicken": ("box", (0.04, 0.028, 0.014), (0.93, 0.75, 0.60, 1)),
 }
 VEGETABLES = {
-    "carrot": ("capsule", (0.016, 0.03), (0.95, 0.45, 0.08, 1)),
+    "carrot": ("box", (0.035, 0.014, 0.014), (0.95, 0.45, 0.08, 1)),  # a box: a held capsule slowly rolls
     "broccoli": ("box", (0.022, 0.022, 0.022), (0.15, 0.55, 0.15, 1)),
 }
 BREAD = {
