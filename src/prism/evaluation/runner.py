@@ -56,6 +56,7 @@ class TrialResult:
     steps: int
     attempts: int = 1
     error: str | None = None
+    memory_value: object = None  # the task's memory variable this trial (from info; for analysis only)
 
 
 @dataclass
@@ -83,6 +84,15 @@ class RolloutResult:
                 "failed_trials": len(self.trials) - len(done),
                 "seeds": [t.seed for t in self.trials], "per_trial": [asdict(t) for t in self.trials],
                 "gate_trace": self.gate_trace}
+
+
+def _plain(v):
+    """A JSON-friendly copy of a memory value (numpy scalars and arrays become Python values)."""
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return v
 
 
 def _frame(obs: dict) -> np.ndarray | None:
@@ -221,6 +231,7 @@ def _run_wave(agent, pool: _Pool, wave: list[tuple[int, int]], cfg: RolloutConfi
                     frames[i].append(f)
                 if term or trunc or success[i] or (horizon is not None and steps[i] >= horizon):
                     active[i] = False
-    trials = [(TrialResult(seed, success[i] and errors[i] is None, steps[i], error=errors[i]), frames[i])
+    trials = [(TrialResult(seed, success[i] and errors[i] is None, steps[i], error=errors[i],
+                           memory_value=_plain((infos[i] or {}).get("memory_value"))), frames[i])
               for i, (seed, _) in enumerate(wave)]
     return {"trials": trials, "gate_trace": gate_trace if isinstance(agent, PolicyAgent) else []}
