@@ -44,6 +44,9 @@ class _DrawerExpert(Expert):
         # always the same order, so the arm ends in the same pose whatever the memory value
         for i in range(self.env.drawers.num_drawers):
             yield from self.close_drawer(i)
+        env = self.env
+        while env.closed_at is None or env.t - env.closed_at < env.hold_steps + 2:  # full: the stated wait
+            yield self.skills.hold()
 
     def guess(self):
         return int(self.rng.integers(self.env.num_choices))

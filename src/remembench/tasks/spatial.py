@@ -7,7 +7,7 @@ import numpy as np
 
 from remembench.kitchen.fixtures import Counter, DrawerUnit, Saucer, Sink
 from remembench.kitchen.objects import BOTTLES, FRUIT, kind
-from remembench.tasks.base import EpisodeSpec, KitchenTaskEnv
+from remembench.tasks.base import CONTROL_FREQ, EpisodeSpec, KitchenTaskEnv
 from remembench.tasks.layout import COUNTER_X, COUNTER_Y, TOP_Z
 
 CLOSED = 0.015  # a drawer pulled out less than this counts as closed
@@ -17,12 +17,15 @@ class DrawerTaskEnv(KitchenTaskEnv):
     """A drawer unit on the counter, all drawers open at the start; a small sink to the right."""
 
     CATEGORY = "spatial"
-    NUM_DRAWERS = {"lite": 3, "full": 4}
+    NUM_DRAWERS = {"lite": 3, "full": 3}
     OPEN = 0.15
+    # full: after closing the drawers the robot must wait this long before reopening one (a longer
+    # gap between cue and decision); reopening early fails the episode
+    HOLD_S = {"lite": 0.0, "full": 20.0}
 
     def build_scene(self):
         n = self.NUM_DRAWERS[self.variant]
-        self.drawers = self.add_fixture(DrawerUnit("drawers", (0.80, 0.13 if n == 3 else 0.06), num_drawers=n,
+        self.drawers = self.add_fixture(DrawerUnit("drawers", (0.80, 0.13), num_drawers=n,
                                                    top_z=TOP_Z, travel=self.OPEN + 0.01))
         self.sink = Sink("sink", (0.56, -0.30), half=(0.09, 0.10), top_z=TOP_Z, depth=0.12)
         self.add_fixture(Counter("counter", COUNTER_X, COUNTER_Y, TOP_Z, hole=self.sink.hole, hole_depth=self.sink.depth))
@@ -34,6 +37,7 @@ class DrawerTaskEnv(KitchenTaskEnv):
         return self.NUM_DRAWERS[self.variant]
 
     def open_all(self):
+        self.closed_at, self.reopened_early = None, False
         for i in range(self.drawers.num_drawers):
             self.drawers.set_opening(self.sim, i, self.OPEN)
         self.sink.lever.set_angle(self.sim, 0.0)
@@ -42,6 +46,27 @@ class DrawerTaskEnv(KitchenTaskEnv):
     def put_in_drawer(self, name: str, i: int, dx: float = 0.0):
         c = self.drawers.inside_pos(self.sim, i)
         self.place_object(name, (c[0] + dx, c[1]), c[2] - 0.005)
+
+    @property
+    def hold_steps(self) -> int:
+        return int(round(self.HOLD_S[self.variant] * CONTROL_FREQ))
+
+    def hold_phrase(self) -> str:
+        return f", wait {self.HOLD_S[self.variant]:g} seconds," if self.hold_steps else ","
+
+    def track_hold(self) -> None:
+        """Remember when all drawers were first closed; flag a drawer reopened before the wait is over."""
+        if self.closed_at is None:
+            if self.all_closed():
+                self.closed_at = self.t
+        elif self.t - self.closed_at < self.hold_steps and not self.all_closed():
+            self.reopened_early = True
+
+    def hold_respected(self) -> bool:
+        return self.closed_at is not None and not self.reopened_early
+
+    def task_step(self):
+        self.track_hold()
 
     def all_closed(self) -> bool:
         return all(self.drawers.opening(self.sim, i) < CLOSED for i in range(self.drawers.num_drawers))
@@ -59,7 +84,7 @@ class RetrieveFruit(DrawerTaskEnv):
 
     TASK = "RetrieveFruit"
     MEMORY_VARIABLE = "fruit_drawer"
-    HORIZONS = {"lite": 420, "full": 1400}
+    HORIZONS = {"lite": 420, "full": 1000}
     DESCRIPTION = "See which drawer holds the fruit, close all drawers, then fetch the fruit into the sink."
 
     def build_items(self):
@@ -74,7 +99,8 @@ class RetrieveFruit(DrawerTaskEnv):
         fruit = str(rng.choice(list(FRUIT)))
         i = int(rng.integers(self.num_choices)) if self.forced_memory is None else int(self.forced_memory)
         n = self.num_choices
-        instruction = (f"Close the {n} drawers, then take the {fruit} back out of its drawer and put it in the sink.")
+        instruction = (f"Close the {n} drawers{self.hold_phrase()} then take the {fruit} back out of its drawer "
+                       f"and put it in the sink.")
         return EpisodeSpec(instruction, dict(fruit=fruit, drawer=i, dx=float(rng.uniform(-0.025, 0.01))),
                            memory_value=i, memory_class=i)
 
@@ -83,7 +109,8 @@ class RetrieveFruit(DrawerTaskEnv):
         self.put_in_drawer(self.item, spec.params["drawer"], spec.params["dx"])
 
     def is_success(self):
-        return self.sink.contains(self.object_pos(self.item)) and not self.gripper_holding(self.item)
+        return (self.sink.contains(self.object_pos(self.item)) and not self.gripper_holding(self.item)
+                and self.hold_respected())
 
     def cue_window(self):
         return self.drawers.is_open(self.sim, self.spec.params["drawer"]) and self.item_drawer(self.item) is not None
@@ -98,7 +125,7 @@ class RetrieveOil(DrawerTaskEnv):
 
     TASK = "RetrieveOil"
     MEMORY_VARIABLE = "bottle_drawer"
-    HORIZONS = {"lite": 400, "full": 1400}
+    HORIZONS = {"lite": 400, "full": 1000}
     DESCRIPTION = "Note where each bottle is stored, close the drawers, then take out the named bottle."
     LIFT = 0.10  # the bottle counts as picked up when held this high above the counter, outside the drawers
 
@@ -120,7 +147,7 @@ class RetrieveOil(DrawerTaskEnv):
         layout = {}
         for d in range(self.num_choices):
             layout[d] = target if d == i else (order.pop() if order else None)
-        instruction = f"Close the drawers, then open the one with the {target} and take the {target} out."
+        instruction = f"Close the drawers{self.hold_phrase()} then open the one with the {target} and take the {target} out."
         return EpisodeSpec(instruction, dict(bottle=target, drawer=i, layout=layout,
                                              dx=rng.uniform(-0.02, 0.02, self.num_choices).tolist()),
                            memory_value=i, memory_class=i)
@@ -133,7 +160,8 @@ class RetrieveOil(DrawerTaskEnv):
 
     def is_success(self):
         p = self.object_pos(self.item)
-        return self.gripper_holding(self.item) and p[2] > TOP_Z + self.LIFT and self.item_drawer(self.item) is None
+        return (self.gripper_holding(self.item) and p[2] > TOP_Z + self.LIFT and self.item_drawer(self.item) is None
+                and self.hold_respected())
 
     def cue_window(self):
         return self.drawers.is_open(self.sim, self.spec.params["drawer"]) and self.item_drawer(self.item) is not None
