@@ -182,3 +182,18 @@ def test_knob_turns_on_when_pushed_and_stays():
     for _ in range(20):  # no detent: a lever at its limit rests there
         env.step(np.zeros(11, np.float32))
     assert knob.is_on(e.sim)
+
+
+def test_drawer_state_follows_its_slide_joint():
+    env = cached_env("RetrieveFruit")
+    _, info = env.reset(seed=0)
+    e = env.unwrapped.sim_env
+    assert all(info["privileged"]["fixtures"][f"drawer{i}_open"] for i in range(3))  # all open at the start
+    for opening, is_open in ((0.0, False), (0.03, False), (0.1, True)):
+        e.drawers.set_opening(e.sim, 1, opening)
+        e.sim.forward()
+        adr = e.sim.model.get_joint_qpos_addr("drawers_drawer1_joint")
+        assert abs(e.sim.data.qpos[adr] + opening) < 1e-12  # the joint slides toward the robot (-x)
+        assert e.fixture_states()["drawer1_open"] == is_open
+        assert abs(e.drawers.opening(e.sim, 1) - opening) < 1e-12
+

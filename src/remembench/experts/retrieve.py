@@ -45,6 +45,7 @@ class _DrawerExpert(Expert):
         for i in range(self.env.drawers.num_drawers):
             yield from self.close_drawer(i)
         env = self.env
+        yield from self.skills.move([0.50, 0.13, CARRY_Z - 0.05], tol=0.01)  # park: the same pose every time
         while env.closed_at is None or env.t - env.closed_at < env.hold_steps + 2:  # full: the stated wait
             yield self.skills.hold()
 

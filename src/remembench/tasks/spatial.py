@@ -11,6 +11,7 @@ from remembench.tasks.base import CONTROL_FREQ, EpisodeSpec, KitchenTaskEnv
 from remembench.tasks.layout import COUNTER_X, COUNTER_Y, TOP_Z
 
 CLOSED = 0.015  # a drawer pulled out less than this counts as closed
+SETTLE_STEPS = 30  # decision steps start 1.5 s after the last drawer closed: the arm is parked by then
 
 
 class DrawerTaskEnv(KitchenTaskEnv):
@@ -68,6 +69,9 @@ class DrawerTaskEnv(KitchenTaskEnv):
     def task_step(self):
         self.track_hold()
 
+    def settled_closed(self) -> bool:
+        return self.closed_at is not None and self.t - self.closed_at >= SETTLE_STEPS and self.all_closed()
+
     def all_closed(self) -> bool:
         return all(self.drawers.opening(self.sim, i) < CLOSED for i in range(self.drawers.num_drawers))
 
@@ -117,7 +121,7 @@ class RetrieveFruit(DrawerTaskEnv):
 
     def decision_step(self):
         # every drawer shut and the fruit still inside: nothing in view says which drawer
-        return self.all_closed() and self.item_drawer(self.item) is not None
+        return self.settled_closed() and self.item_drawer(self.item) is not None
 
 
 class RetrieveOil(DrawerTaskEnv):
@@ -167,4 +171,4 @@ class RetrieveOil(DrawerTaskEnv):
         return self.drawers.is_open(self.sim, self.spec.params["drawer"]) and self.item_drawer(self.item) is not None
 
     def decision_step(self):
-        return self.all_closed() and self.item_drawer(self.item) is not None
+        return self.settled_closed() and self.item_drawer(self.item) is not None
