@@ -11,11 +11,12 @@ from torch import nn
 def build_adamw(model: nn.Module, lr: float, weight_decay: float, betas: tuple[float, float],
                 eps: float, fused: bool = False) -> torch.optim.AdamW:
     """Weight decay on weight matrices (ndim >= 2); none on biases, norms and gates' scalars,
-    whose decay only pulls them towards an arbitrary zero. Frozen parameters are left out."""
+    whose decay only pulls them towards an arbitrary zero, nor on parameters a module marks
+    ``_no_weight_decay`` (e.g. Mamba's A_log and D). Frozen parameters are left out."""
     decay, no_decay = [], []
     for p in model.parameters():
         if p.requires_grad:
-            (decay if p.dim() >= 2 else no_decay).append(p)
+            (decay if p.dim() >= 2 and not getattr(p, "_no_weight_decay", False) else no_decay).append(p)
     if not decay and not no_decay:
         raise ValueError("the model has no trainable parameters (check train.freeze)")
     groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
