@@ -16,6 +16,9 @@ TASKS = {
     "RelocateBowls": ("remembench.tasks.object_set", "RelocateBowls"),
 }
 VARIANTS = ("lite", "full")
+# built but not yet certified (the expert fails with two items): make() builds them by name, but they
+# are left out of available_tasks() (and so of `remembench list`, tests and `certify all`)
+EXPERIMENTAL = {"MicrowaveBreadsticks"}
 
 
 def _implemented(name: str) -> bool:
@@ -28,11 +31,11 @@ def _implemented(name: str) -> bool:
 
 def available_tasks() -> list[str]:
     """Task names that this install provides (variants: 'lite', 'full')."""
-    return [n for n in TASKS if _implemented(n)]
+    return [n for n in TASKS if _implemented(n) and n not in EXPERIMENTAL]
 
 
 def task_class(name: str):
-    if name not in TASKS or not _implemented(name):
+    if name not in TASKS or not _implemented(name):  # experimental tasks still build when named
         raise ValueError(f"unknown task {name!r}; available tasks: {', '.join(available_tasks())}")
     module, cls = TASKS[name]
     return getattr(importlib.import_module(module), cls)

@@ -25,7 +25,7 @@ def look_at_xyaxes(eye, target) -> str:
 
 
 def add_agentview_camera(worldbody: ET.Element, base_body: str = "mobilebase0_base",
-                         eye=(0.05, 0.0, 1.95), target=(0.64, 0.0, 0.90), fovy: float = 50.0) -> None:
+                         eye=(0.05, 0.0, 1.95), target=(0.64, 0.0, 0.90), fovy: float = 38.0) -> None:
     """Mount the agent-view camera on the mobile base (it moves with the base, as in RoboCasa)."""
     for body in worldbody.iter("body"):
         if body.get("name") == base_body:

@@ -24,8 +24,8 @@ VEGETABLES = {
     "broccoli": ("box", (0.022, 0.022, 0.022), (0.15, 0.55, 0.15, 1)),
 }
 BREAD = {
-    "breadstick": ("box", (0.05, 0.012, 0.012), (0.85, 0.65, 0.35, 1)),
-    "baguette": ("box", (0.05, 0.014, 0.014), (0.75, 0.50, 0.25, 1)),
+    "breadstick": ("box", (0.05, 0.016, 0.015), (0.85, 0.65, 0.35, 1)),
+    "baguette": ("box", (0.05, 0.018, 0.016), (0.75, 0.50, 0.25, 1)),
 }
 BOTTLES = {  # "bottle": a cylinder lying on its side (axis along x), so it fits a drawer and a top-down grasp
     "olive oil": ("bottle", (0.021, 0.045), (0.45, 0.55, 0.10, 1)),
