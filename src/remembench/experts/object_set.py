@@ -65,7 +65,3 @@ class _ObjectSetExpert(Expert):
 
 class MicrowaveBreadsticksExpert(_ObjectSetExpert):
     pass
-
-
-class RelocateBowlsExpert(_ObjectSetExpert):
-    pass

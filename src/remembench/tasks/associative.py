@@ -12,6 +12,7 @@ from remembench.tasks.layout import COUNTER_X, COUNTER_Y, TOP_Z
 SAUCER_COLORS = {"white": (0.95, 0.95, 0.93, 1), "blue": (0.35, 0.50, 0.80, 1), "green": (0.45, 0.70, 0.50, 1),
                  "cream": (0.93, 0.87, 0.70, 1)}
 WASH_STEPS = 20  # 1 s under running water counts as washed
+STILL_STEPS = 20  # decisions start once the washed fruit has been held still for 1 s
 SINK_CENTER = (0.62, 0.0)
 
 
@@ -38,10 +39,20 @@ class WashTaskEnv(KitchenTaskEnv):
     def _start_wash_tracking(self):
         self.sink.lever.set_angle(self.sim, 0.7)  # water already running in these tasks
         self.washed_steps = 0
+        self.still_steps = 0
 
     def task_step(self):
-        if self.sink.water_on(self.sim) and self.sink.contains(self.object_pos(self.fruit)):
+        p = self.object_pos(self.fruit)
+        if self.sink.water_on(self.sim) and self.sink.contains(p):
             self.washed_steps += 1
+        v = self.sim.data.get_joint_qvel(self.objects[self.fruit].joints[0])[:3]
+        held_still = self.washed and self.gripper_holding(self.fruit) and p[2] > TOP_Z + 0.08 and np.linalg.norm(v) < 0.02
+        self.still_steps = self.still_steps + 1 if held_still else 0
+
+    def lifted_out(self) -> bool:
+        """Washed fruit held still above the counter for 1 s: the arm has come to rest (its posture
+        no longer shows where it reached before)."""
+        return self.still_steps >= STILL_STEPS
 
     @property
     def washed(self) -> bool:
@@ -108,8 +119,8 @@ class WashAndReturnToContainer(WashTaskEnv):
         return not self.washed and self.on_saucer() is not None
 
     def decision_step(self):
-        # washed and not back on a saucer: the two empty saucers look the same
-        return self.washed and self.on_saucer() is None
+        # washed and lifted out of the sink, not yet back: the two empty saucers look the same
+        return self.washed and self.on_saucer() is None and self.lifted_out()
 
 
 class WashAndReturnToOriginalSpot(WashTaskEnv):
@@ -153,4 +164,4 @@ class WashAndReturnToOriginalSpot(WashTaskEnv):
         return not self.washed and self.on_counter()
 
     def decision_step(self):
-        return self.washed and not (self.on_counter() and not self.gripper_holding(self.fruit))
+        return self.washed and self.lifted_out()

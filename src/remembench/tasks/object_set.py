@@ -56,7 +56,7 @@ class ObjectSetTaskEnv(KitchenTaskEnv):
 
     def task_step(self):
         # reaching down to an empty source is a wrong guess of the count: it fails the episode
-        p = self.robots[0].gripper["right"] and self.sim.data.get_site_xpos("gripper0_right_grip_site")
+        p = self.sim.data.get_site_xpos("gripper0_right_grip_site")
         near = np.hypot(p[0] - SOURCE_XY[0], p[1] - SOURCE_XY[1]) < self.plate.radius and p[2] < TOP_Z + 0.06
         if near and self.remaining() == 0:
             self.overreached = True
