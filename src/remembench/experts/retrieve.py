@@ -9,6 +9,7 @@ from remembench.experts.skills import GRIPPER_CLOSED
 from remembench.tasks.layout import TOP_Z
 
 CARRY_Z = TOP_Z + 0.17  # above the drawer unit's top (0.105 m high)
+DECISION_PAUSE = 12  # a short still look at the closed drawers before acting on the memory
 
 
 class _DrawerExpert(Expert):
@@ -62,6 +63,8 @@ class RetrieveFruitExpert(_DrawerExpert):
         yield from self.close_all()
         while not env.decision_step():
             yield sk.hold()
+        for _ in range(DECISION_PAUSE):
+            yield sk.hold()
         drawer = self.recall()
         yield from self.open_drawer(drawer)
         # pick whatever is in that drawer (the memoryless expert may find it empty)
@@ -83,6 +86,8 @@ class RetrieveOilExpert(_DrawerExpert):
         self.remember(env.item_drawer(env.item))
         yield from self.close_all()
         while not env.decision_step():
+            yield sk.hold()
+        for _ in range(DECISION_PAUSE):
             yield sk.hold()
         drawer = self.recall()
         yield from self.open_drawer(drawer)
