@@ -142,13 +142,13 @@ class CookMeatAndVegetable(CookingTaskEnv):
 
     TASK = "CookMeatAndVegetable"
     MEMORY_VARIABLE = "elapsed_times"
-    HORIZONS = {"lite": 380, "full": 1400}
+    HORIZONS = {"lite": 400, "full": 1400}
     DESCRIPTION = "Turn the burner on, add the vegetable after d1 seconds, turn the burner off d2 seconds later."
-    ADD_DELAYS = {"lite": (6.5, 8.0), "full": (10.0, 16.0)}
+    ADD_DELAYS = {"lite": (7.0, 8.5), "full": (10.0, 16.0)}
     OFF_DELAYS = {"lite": (4.0, 5.5), "full": (8.0, 14.0)}
     # the vegetable waits beside the pan's burner, on the counter toward the robot or further out
     VEG_SPOTS = {"lite": ((0.47, 0.30), (0.60, 0.33)), "full": ((0.47, 0.34), (0.62, 0.38))}
-    ADD_DECISION_AFTER_S = 5.5  # vegetable picked and held still over the pan by then
+    ADD_DECISION_AFTER_S = 6.0  # vegetable picked and held still over the pan by then
     OFF_DECISION_AFTER_S = 3.0  # arm back beside the knob by then
 
     def build_scene(self):
