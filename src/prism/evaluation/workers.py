@@ -2,15 +2,23 @@
 
 A worker that crashes (the process dies, or the env raises) is reported to the caller as an
 :class:`EnvCrash` and can be restarted; the rollout runner retries the trial instead of
-killing the whole evaluation. Workers use the "spawn" start method: no torch/threads state
-is forked, and each worker imports the simulator afresh.
+killing the whole evaluation. Workers are fresh interpreters (``python -m
+prism.evaluation.workers``) talking over a socket pair: no torch/thread state is forked, and
+unlike multiprocessing's spawn the caller needs no ``if __name__ == "__main__"`` guard (scripts,
+notebooks and stdin all work). A worker's stderr goes to a log file whose tail a crash report
+quotes.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
+import pickle
+import socket
+import subprocess
+import sys
+import tempfile
 import traceback
+from multiprocessing.connection import Connection
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -33,8 +41,7 @@ class EnvSpec:
     expert: dict[str, Any] | None = None
 
 
-def _worker(conn, spec: EnvSpec, threads_env: dict[str, str]) -> None:
-    os.environ.update(threads_env)
+def _worker(conn, spec: EnvSpec) -> None:
     env = None
     try:
         import importlib
@@ -89,14 +96,29 @@ class EnvWorker:
 
     def __init__(self, spec: EnvSpec, start_timeout: float = 300.0):
         self.spec = spec
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        threads = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
-        threads.setdefault("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
-        self._proc = ctx.Process(target=_worker, args=(child, spec, threads), daemon=True)
-        self._proc.start()
+        parent, child = socket.socketpair()
+        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+        env.setdefault("MUJOCO_GL", "egl")
+        env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] + [env.get("PYTHONPATH", "")])
+        self._log = tempfile.NamedTemporaryFile(prefix="prism-env-worker-", suffix=".log", delete=False)
+        self._proc = subprocess.Popen([sys.executable, "-m", "prism.evaluation.workers", str(child.fileno())],
+                                      pass_fds=(child.fileno(),), env=env, stdin=subprocess.DEVNULL,
+                                      stdout=self._log, stderr=self._log)
         child.close()
+        self._conn = Connection(parent.detach())
+        self._conn.send(pickle.dumps(spec))
+        self._pending = "start"
         self._call_result(start_timeout, "start")
+
+    def _log_tail(self, chars: int = 1500) -> str:
+        try:
+            with open(self._log.name, errors="replace") as f:
+                text = f.read()
+        except OSError:
+            return ""
+        lines = [l for l in text.splitlines() if "[robosuite" not in l]  # robosuite's start-up chatter
+        tail = "\n".join(lines)[-chars:]
+        return f"\n--- worker log ({self._log.name}) ---\n{tail}" if tail else ""
 
     def _call_result(self, timeout: float, what: str):
         try:
@@ -104,8 +126,9 @@ class EnvWorker:
                 raise EnvCrash(f"env worker for {self.spec.env_id} did not answer '{what}' within {timeout:.0f} s")
             status, payload = self._conn.recv()
         except (EOFError, BrokenPipeError, ConnectionResetError, OSError) as e:
+            code = self._proc.poll()
             raise EnvCrash(f"env worker for {self.spec.env_id} died during '{what}' "
-                           f"(exit code {self._proc.exitcode}): {e!r}") from None
+                           f"(exit code {code}): {e!r}{self._log_tail()}") from None
         if status != "ok":
             raise EnvCrash(f"env {self.spec.env_id} raised during '{what}':\n{payload}")
         return payload
@@ -116,7 +139,8 @@ class EnvWorker:
         try:
             self._conn.send((cmd, arg))
         except (BrokenPipeError, OSError) as e:
-            raise EnvCrash(f"env worker for {self.spec.env_id} is gone (exit code {self._proc.exitcode}): {e!r}") from None
+            raise EnvCrash(f"env worker for {self.spec.env_id} is gone (exit code {self._proc.poll()}): "
+                           f"{e!r}{self._log_tail()}") from None
 
     def recv(self, timeout: float = 120.0):
         return self._call_result(timeout, self._pending)
@@ -133,16 +157,31 @@ class EnvWorker:
 
     @property
     def alive(self) -> bool:
-        return self._proc.is_alive()
+        return self._proc.poll() is None
 
     def close(self) -> None:
         try:
-            if self._proc.is_alive():
+            if self.alive:
                 self._conn.send(("close", None))
-                self._proc.join(timeout=10)
-        except (BrokenPipeError, OSError):
+                self._proc.wait(timeout=10)
+        except (BrokenPipeError, OSError, subprocess.TimeoutExpired):
             pass
-        if self._proc.is_alive():
+        if self.alive:
             self._proc.kill()
-            self._proc.join(timeout=5)
+            self._proc.wait(timeout=5)
         self._conn.close()
+        self._log.close()
+        try:
+            os.unlink(self._log.name)
+        except OSError:
+            pass
+
+
+def _main(fd: int) -> None:
+    conn = Connection(fd)
+    spec = pickle.loads(conn.recv())
+    _worker(conn, spec)
+
+
+if __name__ == "__main__":
+    _main(int(sys.argv[1]))
