@@ -96,7 +96,13 @@ class Checkpoint:
                                   f"policy expects state_dim={self.policy.config.state_dim}: another observation layout")
 
 
-def evaluate_checkpoint(ckpt: Checkpoint, cfg: RolloutConfig, device: str = "cpu", progress: bool = True) -> RolloutResult:
+def evaluate_checkpoint(ckpt: Checkpoint, cfg: RolloutConfig, device: str = "cpu", progress: bool = True,
+                        threads: int = 1) -> RolloutResult:
+    """Closed-loop rollouts of a checkpoint. The thread count is fixed because closed loops amplify
+    float-level differences: the same seeds then give the same trials on the same machine."""
+    import torch
+
+    torch.set_num_threads(threads)
     agent = PolicyAgent(ckpt.policy, ckpt.adapter, memory_stride=ckpt.memory_stride, device=device)
     return run_rollouts(agent, cfg, progress=progress)
 
