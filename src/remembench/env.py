@@ -6,6 +6,7 @@ privileged state for experts and analysis.
 
 from __future__ import annotations
 
+import copy
 import os
 import string
 from dataclasses import dataclass
@@ -155,9 +156,10 @@ class RememEnv(gym.Env):
         e = self.sim_env
         return {
             "success": bool(e._check_success()), "task": self.task, "variant": self.variant,
-            "memory_variable": e.MEMORY_VARIABLE, "memory_value": e.memory_now(), "memory_class": e.memory_class_now(),
+            "memory_variable": e.MEMORY_VARIABLE, "memory_value": copy.deepcopy(e.memory_now()),
+            "memory_class": e.memory_class_now(),
             "cue_window": bool(e.cue_window()), "decision_step": bool(e.decision_step()),
-            "privileged": e.privileged(), "params": dict(e.spec.params), "step": self._steps,
+            "privileged": e.privileged(), "params": copy.deepcopy(e.spec.params), "step": self._steps,
         }
 
     # ----- robomimic-style state and metadata -----
