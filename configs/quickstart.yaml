@@ -1,5 +1,6 @@
-# The quickstart's recipe: a small PRISM on cached frozen features, trains in a few minutes
-# on a CPU (d=128, 3 layers, n=16 memory steps at 5 Hz, batch 16).
+# The quickstart's recipe: a small PRISM on cached frozen features that trains in minutes on a
+# CPU (d=128, 3 layers = 1 local + 1 global + 1 fusion; windows of 64 memory steps at 5 Hz,
+# i.e. 12.8 s of history, enough to span a lite episode; batch 8; 1200 steps).
 #   prism train configs/quickstart.yaml data.path=data/quickstart/CookMeat-lite.hdf5
 # The memoryless comparison is the same file with model.policy=prism-nomem name=quickstart_nomem.
 name: quickstart
@@ -12,15 +13,15 @@ model:
   n_heads: 4
   head_hidden: 256
 data:
-  memory_steps: 16      # window T; also the policy's memory budget n unless the policy fixes it (prism-nomem: n=1)
+  memory_steps: 64      # window T; also the policy's memory budget n unless the policy fixes it (prism-nomem: n=1)
   path: data/quickstart/demos.hdf5
-  encoder_id: patch16
+  encoder_id: patch4    # 2x2 grid of 4x4-pooled RGB patches per camera: 10 tokens per step
   memory_stride: 4
   chunk_size: 16
   in_memory: true
 train:
-  max_steps: 600
-  batch_size: 16
+  max_steps: 1200
+  batch_size: 8
   lr: 5.0e-4
   weight_decay: 0.01
   warmup_steps: 50

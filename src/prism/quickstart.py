@@ -29,10 +29,10 @@ POLICIES = ("prism", "prism-nomem")
 class QuickstartConfig:
     task: str = DEFAULT_TASK
     variant: str = "lite"
-    episodes: int = 40
+    episodes: int = 60
     workers: int = 2
     collect_seed: int = 0
-    encoder_id: str = "patch16"
+    encoder_id: str = "patch4"
     recipe: str = "quickstart.yaml"
     train_overrides: list[str] = field(default_factory=list)
     eval_trials: int = 20
@@ -126,10 +126,10 @@ def plot_success(evals: dict, path: Path, title: str) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default=DEFAULT_TASK, help=f"lite ReMemBench task (default {DEFAULT_TASK})")
-    p.add_argument("--episodes", type=int, help="demonstrations to collect (default 40; --smoke: 3)")
+    p.add_argument("--episodes", type=int, help="demonstrations to collect (default 60; --smoke: 3)")
     p.add_argument("--trials", type=int, help="closed-loop trials per policy (default 20; --smoke: 2)")
     p.add_argument("--workers", type=int, default=2, help="collection processes")
-    p.add_argument("--encoder", help="frozen encoder id for the feature cache (default patch16)")
+    p.add_argument("--encoder", help="frozen encoder id for the feature cache (default patch4)")
     p.add_argument("--out", type=Path, default=Path("outputs/quickstart"), help="output folder")
     p.add_argument("--json", type=Path, help="result file (default: <out>/result.json)")
     p.add_argument("--smoke", action="store_true", help="toy sizes: the whole path in a few minutes")
