@@ -7,9 +7,14 @@
 This package never imports ``prism``.
 """
 
+import logging
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must be set before mujoco loads a GL backend
+# robosuite logs a dozen start-up warnings per env (missing private macros, unused controller
+# parts of PandaOmron); keep its errors, drop the chatter. Set REMEMBENCH_ROBOSUITE_LOGS=1 to see it.
+if not os.environ.get("REMEMBENCH_ROBOSUITE_LOGS"):
+    logging.getLogger("robosuite_logs").addFilter(lambda record: record.levelno >= logging.ERROR)
 
 from remembench.env import PROPRIO_KEYS  # noqa: E402
 from remembench.kitchen.cameras import CAMERAS, IMAGE_KEYS  # noqa: E402
