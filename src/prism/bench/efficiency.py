@@ -118,6 +118,19 @@ def _train_batch(cfg, n: int, device) -> dict:
     return b
 
 
+def _timed_peak(fn, repeats: int, device) -> tuple[float, int]:
+    """(seconds per call, peak bytes) of ``repeats`` calls after one warm-up call."""
+    fn()  # warm-up (allocator, kernels)
+    with PeakMemory(device) as pm:
+        _sync(device)
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        _sync(device)
+        seconds = (time.perf_counter() - t0) / repeats
+    return seconds, pm.peak_bytes
+
+
 def measure_train(policy, n: int, repeats: int, device) -> dict:
     policy.train()
     batch = _train_batch(policy.config, n, device)
@@ -127,16 +140,8 @@ def measure_train(policy, n: int, repeats: int, device) -> dict:
         loss, _ = policy(batch)
         loss.backward()
 
-    step()  # warm-up (allocator, kernels)
-    policy.zero_grad(set_to_none=True)
-    with PeakMemory(device) as pm:
-        _sync(device)
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            step()
-        _sync(device)
-        seconds = (time.perf_counter() - t0) / repeats
-    return {"seconds": seconds, "peak_bytes": pm.peak_bytes, "kv_bytes": None}
+    seconds, peak = _timed_peak(step, repeats, device)
+    return {"seconds": seconds, "peak_bytes": peak, "kv_bytes": None}
 
 
 def unit_policy(arch: str, tokens_per_camera: int, n: int):
@@ -154,25 +159,17 @@ def measure_unit_block(policy, n: int, repeats: int, device) -> dict:
     policy.train()
     cfg = policy.config
     tokens = torch.randn(1, n, cfg.tokens_per_step, cfg.d_model, device=device, requires_grad=True)
-    prefix = torch.randn(1, 1, cfg.d_model, device=device)
     timestep = torch.arange(n, device=device)[None]
     pad = torch.zeros(1, n, dtype=torch.bool, device=device)
 
     def run():
         policy.zero_grad(set_to_none=True)
-        policy.encode(tokens, prefix, timestep, pad).square().mean().backward()
+        policy.encode(tokens, None, timestep, pad).square().mean().backward()
 
-    run()
-    with PeakMemory(device) as pm:
-        _sync(device)
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            run()
-        _sync(device)
-        seconds = (time.perf_counter() - t0) / repeats
+    seconds, peak = _timed_peak(run, repeats, device)
     params = backbone_parameters(policy)
-    return {"seconds": seconds, "peak_bytes": pm.peak_bytes, "kv_bytes": None, "params": params,
-            "seconds_per_param": seconds / params, "peak_bytes_per_param": pm.peak_bytes / params}
+    return {"seconds": seconds, "peak_bytes": peak, "kv_bytes": None, "params": params,
+            "seconds_per_param": seconds / params, "peak_bytes_per_param": peak / params}
 
 
 def _mask_skip(arch: str, n: int, s: EfficiencySettings) -> dict | None:
