@@ -317,3 +317,18 @@ def test_unknown_policy_and_override_are_named():
         prism.make_policy("transformer-xxl")
     with pytest.raises(ConfigError, match="not_a_field"):
         prism.make_policy("prism", not_a_field=3)
+
+
+def test_checkpointed_local_stage_gives_the_same_loss_and_gradients():
+    torch.manual_seed(0)
+    a = small("prism").train()
+    b = small("prism", checkpoint_local=True).train()
+    b.load_state_dict(a.state_dict())
+    batch = random_batch(a.config, steps=4)
+    la, _ = a(batch)
+    lb, _ = b(batch)
+    la.backward()
+    lb.backward()
+    assert torch.allclose(la, lb, atol=1e-6)
+    for (n, pa), pb in zip(a.named_parameters(), b.parameters()):
+        assert torch.allclose(pa.grad, pb.grad, atol=1e-5), n

@@ -24,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     eff.add_argument("--tokens-per-camera", type=int, help="visual tokens per camera (default: 198, the paper's)")
     eff.add_argument("--protocols", nargs="+", choices=["stream", "train", "unit-block"],
                      help="subset of protocols to run")
+    eff.add_argument("--archs", nargs="+", help="architectures to sweep (default prism full hybrid; "
+                     "'prism+ckpt' = prism with checkpoint_local=True)")
     eff.add_argument("--no-other-policies", action="store_true",
                      help="skip the n=max streaming record of every other registered policy")
 
@@ -44,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
         s.tokens_per_camera = args.tokens_per_camera
     if args.protocols:
         s.protocols = tuple(args.protocols)
+    if args.archs:
+        s.archs = tuple(args.archs)
     if args.no_other_policies:
         s.other_policies = False
     print(f"efficiency benchmark: n={list(s.memory_steps)} tokens/camera={s.tokens_per_camera} "

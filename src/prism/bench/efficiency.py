@@ -36,6 +36,13 @@ from .memory import PeakMemory
 from .streaming import random_observation, streaming_cost
 
 CORE = ("prism", "full", "hybrid")
+# benchmark-only variants: a registered policy with overrides
+VARIANTS = {"prism+ckpt": ("prism", {"checkpoint_local": True})}
+
+
+def build(arch: str, **overrides):
+    name, extra = VARIANTS.get(arch, (arch, {}))
+    return make_policy(name, **extra, **overrides)
 PAPER_TOKENS_PER_CAMERA = 198   # 1 proprio + 2 x 198 visual + 1 action = 398 tokens per step
 
 
@@ -146,8 +153,8 @@ def measure_train(policy, n: int, repeats: int, device) -> dict:
 
 def unit_policy(arch: str, tokens_per_camera: int, n: int):
     """The smallest repeating unit of each backbone."""
-    layers = dict(n_layers=3, local_layers=1, fusion_layers=1) if arch == "prism" else dict(n_layers=1)
-    return make_policy(arch, tokens_per_camera=tokens_per_camera, memory_steps=n, **layers)
+    layers = dict(n_layers=3, local_layers=1, fusion_layers=1) if arch.startswith("prism") else dict(n_layers=1)
+    return build(arch, tokens_per_camera=tokens_per_camera, memory_steps=n, **layers)
 
 
 def backbone_parameters(policy) -> int:
@@ -200,7 +207,7 @@ def run_efficiency(settings: EfficiencySettings, progress=print) -> dict:
     for n in settings.memory_steps:
         for arch in settings.archs:
             if "stream" in settings.protocols:
-                policy = make_policy(arch, tokens_per_camera=stream_tpc, memory_steps=n).to(device).eval()
+                policy = build(arch, tokens_per_camera=stream_tpc, memory_steps=n).to(device).eval()
                 with torch.no_grad():
                     r = measure_stream(policy, n, settings.stream_steps, device)
                 records.append(_record(arch, n, policy.config, "stream", r, policy.num_parameters(),
@@ -209,7 +216,7 @@ def run_efficiency(settings: EfficiencySettings, progress=print) -> dict:
                 del policy
             skip = _mask_skip(arch, n, settings)
             if "train" in settings.protocols:
-                policy = make_policy(arch, tokens_per_camera=settings.tokens_per_camera, memory_steps=n).to(device)
+                policy = build(arch, tokens_per_camera=settings.tokens_per_camera, memory_steps=n).to(device)
                 r = skip or measure_train(policy, n, settings.train_repeats, device)
                 records.append(_record(arch, n, policy.config, "train", r, policy.num_parameters(),
                                        repeats=settings.train_repeats, batch_size=1))

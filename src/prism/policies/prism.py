@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from ..config import ConfigError, PolicyConfig
 from ..nn.blocks import Block
@@ -49,6 +50,9 @@ class PrismConfig(PolicyConfig):
     compression       if set, the compression factor m; summary_tokens is derived from it
     window_steps      sliding-window length (steps) of the hybrid backbone
     resampler_ffn     SwiGLU multiplier after the resampler's cross-attention (0 = none)
+    checkpoint_local  recompute the per-step (local, resampler, fusion) stages in the backward
+                      pass instead of storing their inner activations (only each stage's output
+                      is kept), at the price of one extra forward of those stages
     """
 
     backbone: str = "prism"
@@ -59,6 +63,7 @@ class PrismConfig(PolicyConfig):
     compression: float | None = None
     window_steps: int = 8
     resampler_ffn: float = 0.0
+    checkpoint_local: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -141,7 +146,14 @@ class PrismPolicy(Policy):
         b, t, k, d = tokens.shape
         if self.config.backbone != "prism":
             return self.temporal(tokens, prefix, timestep, step_pad)[:, :, -1]
-        local, comp = self._compress(tokens.reshape(b * t, k, d))
+        flat = tokens.reshape(b * t, k, d)
+        if self.config.checkpoint_local and torch.is_grad_enabled():
+            # keep only each stage's outputs; the blocks' inner activations are recomputed
+            local, comp = checkpoint(self._compress, flat, use_reentrant=False)
+            glob = self.temporal(comp.reshape(b, t, -1, d), prefix, timestep, step_pad)
+            out = checkpoint(self._fuse, local, glob.reshape(b * t, -1, d), use_reentrant=False)
+            return out.reshape(b, t, d)
+        local, comp = self._compress(flat)
         glob = self.temporal(comp.reshape(b, t, -1, d), prefix, timestep, step_pad)
         return self._fuse(local, glob.reshape(b * t, -1, d)).reshape(b, t, d)
 
