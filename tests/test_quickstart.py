@@ -1,0 +1,48 @@
+"""The main job end to end at toy size, and the experiment tables."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from prism.experiment import category_markdown, category_rows
+
+
+def test_quickstart_smoke_end_to_end(tmp_path):
+    """collect -> feature cache -> train prism and prism-nomem -> closed-loop eval -> outputs."""
+    from prism.cli import main
+
+    out = tmp_path / "qs"
+    assert main(["quickstart", "--smoke", "--task", "CookMeat", "--out", str(out)]) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["task"] == "CookMeat" and result["smoke"] is True
+    assert set(result["policies"]) == {"prism", "prism-nomem"}
+    for name, r in result["policies"].items():
+        assert r["trials"] == 2 and 0.0 <= r["success"] <= 1.0
+        assert (out / "runs" / name / "policy" / "model.safetensors").exists()
+        assert (out / "eval" / name / "eval.json").exists()
+    assert (out / "success.png").stat().st_size > 0
+    assert list((out / "eval" / "prism" / "videos").glob("*.mp4"))
+    assert (out / "gate_trace.png").exists()
+    # a rerun resumes: demonstrations, cache, training and evaluation are all reused
+    assert main(["quickstart", "--smoke", "--task", "CookMeat", "--out", str(out)]) == 0
+    again = json.loads((out / "result.json").read_text())
+    assert again["policies"] == result["policies"]
+    assert again["timings_s"]["eval_prism_s"] == 0.0
+
+
+def test_category_table_pools_tasks_and_averages_categories():
+    cells = [
+        {"policy": "prism", "task": "CookMeat", "successes": 8, "trials": 10},
+        {"policy": "prism", "task": "CookMeatAndVegetable", "successes": 4, "trials": 10},
+        {"policy": "prism", "task": "WashAndReturnToContainer", "successes": 9, "trials": 10},
+        {"policy": "prism-nomem", "task": "CookMeat", "successes": 3, "trials": 10},
+    ]
+    table = category_rows(cells)
+    assert table["prism"]["prospective"] == {"successes": 12, "trials": 20, "success": 0.6}
+    assert table["prism"]["object-associative"]["success"] == 0.9
+    assert table["prism"]["average"]["success"] == pytest.approx(0.75)
+    md = category_markdown(table)
+    assert "| prism | 0.90 (9/10) | 0.60 (12/20) | 0.75 |" in md
+    assert "| prism-nomem | – | 0.30 (3/10) | 0.30 |" in md
