@@ -8,3 +8,17 @@ os.environ.setdefault("PRISM_TEXT_ENCODER", "hash")  # fast, deterministic instr
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _close_cached_envs_after_module():
+    """Envs cached by the remembench tests live for one test module, not the whole session."""
+    yield
+    import sys
+
+    helpers = sys.modules.get("_remembench_helpers")
+    if helpers is not None:
+        helpers.close_cached_envs()
