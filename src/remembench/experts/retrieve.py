@@ -53,20 +53,26 @@ class _DrawerExpert(Expert):
     def guess(self):
         return int(self.rng.integers(self.env.num_choices))
 
+    def recall_and_open(self):
+        """Remember the item's drawer, close every drawer, wait for the decision step, then open
+        the drawer memory says (a guess for the memoryless expert). Returns that drawer."""
+        self.remember(self.env.item_drawer(self.env.item))
+        yield from self.close_all()
+        while not self.env.decision_step():
+            yield self.skills.hold()
+        for _ in range(DECISION_PAUSE):
+            yield self.skills.hold()
+        drawer = self.recall()
+        yield from self.open_drawer(drawer)
+        return drawer
+
 
 class RetrieveFruitExpert(_DrawerExpert):
     """Memory: the drawer the fruit was seen in."""
 
     def plan(self):
         env, sk = self.env, self.skills
-        self.remember(env.item_drawer(env.item))
-        yield from self.close_all()
-        while not env.decision_step():
-            yield sk.hold()
-        for _ in range(DECISION_PAUSE):
-            yield sk.hold()
-        drawer = self.recall()
-        yield from self.open_drawer(drawer)
+        drawer = yield from self.recall_and_open()
         # pick whatever is in that drawer (the memoryless expert may find it empty)
         c = env.drawers.inside_pos(env.sim, drawer)
         p = self.obj_pos(env.item)
@@ -83,14 +89,7 @@ class RetrieveOilExpert(_DrawerExpert):
 
     def plan(self):
         env, sk = self.env, self.skills
-        self.remember(env.item_drawer(env.item))
-        yield from self.close_all()
-        while not env.decision_step():
-            yield sk.hold()
-        for _ in range(DECISION_PAUSE):
-            yield sk.hold()
-        drawer = self.recall()
-        yield from self.open_drawer(drawer)
+        drawer = yield from self.recall_and_open()
         c = env.drawers.inside_pos(env.sim, drawer)
         # take out whatever lies in that drawer: the memoryless expert may bring the wrong bottle
         names = [n for n in env.objects if env.drawers.contains(env.sim, drawer, self.obj_pos(n))]
