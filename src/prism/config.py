@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field, fields
-from pathlib import Path
+from dataclasses import dataclass, fields
 from typing import Any
 
 GATES = ("mlp", "linear", "blind", "none", "sink")
@@ -149,9 +148,5 @@ def config_fields(cls: type) -> set[str]:
     return {f.name for f in fields(cls)}
 
 
-def save_json(path: str | Path, data: dict[str, Any]) -> None:
-    Path(path).write_text(json.dumps(data, indent=2, sort_keys=True))
-
-
 __all__ = ["PolicyConfig", "ConfigError", "GATES", "LOSSES", "DEFAULT_CAMERAS",
-           "config_fields", "save_json", "field"]
+           "config_fields"]

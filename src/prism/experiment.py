@@ -13,7 +13,6 @@ paper's layout, pooled over tasks and seeds) and, for scaling, ``scaling.png``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 

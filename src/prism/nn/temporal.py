@@ -9,7 +9,7 @@ a KV cache (streaming), and both apply :func:`attention_mask`, so they agree.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn

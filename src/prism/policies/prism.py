@@ -22,7 +22,6 @@ computed when it saw its own last n steps, so the receptive field grows with dep
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import Tensor, nn
