@@ -56,8 +56,7 @@ def train_and_evaluate(policy: str, task: str, variant: str, dataset: Path, runs
         raise FileNotFoundError(f"training recipe {recipe_path} not found (run from a clone of the repository)")
     all_overrides = [f"name={run_name}", f"output_dir={runs_dir}", f"seed={seed}", f"model.policy={policy}",
                      f"data.path={dataset}", f"data.encoder_id={encoder_id}", *overrides]
-    if policy == "prism-nomem":
-        all_overrides.append("model.memory_steps=1")
+    # prism-nomem keeps its registered n=1 on the same windows (run_config's memory-budget rule)
     t0 = time.perf_counter()
     policy_dir = train(RunConfig.load(recipe_path, all_overrides))
     seconds_train = time.perf_counter() - t0
