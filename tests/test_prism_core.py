@@ -156,6 +156,36 @@ def test_start_padding_is_invisible():
     assert torch.allclose(out[:, pad:], ref, atol=1e-5)
 
 
+@pytest.mark.parametrize("gate", ["mlp", "linear", "blind", "none", "sink"])
+def test_last_token_block_equals_full_block_row(gate):
+    """PRISM's last fusion block computes only the token the head reads; it must equal that row."""
+    from prism.nn.blocks import Block
+
+    torch.manual_seed(0)
+    blk = Block(16, 2, gate=gate)
+    x = torch.randn(3, 7, 16)
+    assert torch.allclose(blk.forward_last(x), blk(x)[:, -1:], atol=1e-6)
+
+
+@pytest.mark.parametrize("name", CORE)
+def test_materialising_attention_matches_fused_sdpa(name):
+    """The benchmark's "math" kernel computes the same attention as fused SDPA, padding included."""
+    from prism.nn.attention import attention_impl
+
+    torch.manual_seed(0)
+    p = small(name, gate="sink")
+    batch = random_batch(p.config, steps=6)
+    batch["observation.state_is_pad"] = torch.tensor([[True, True, False, False, False, False]] * 2)
+    ref = p.predict_action_chunk(batch)
+    with attention_impl("math"):
+        out = p.predict_action_chunk(batch)
+        streamed = stream(p, {k: (v if k == "task" else v[:, 2:]) for k, v in batch.items()})
+    assert torch.allclose(out[:, 2:], ref[:, 2:], atol=1e-5)
+    assert torch.allclose(streamed, ref[:, 2:], atol=1e-5)
+    with pytest.raises(ValueError, match="sdpa"):
+        attention_impl("flash3")
+
+
 # --------------------------------------------------------------------------- streaming ---
 @pytest.mark.parametrize("name", CORE)
 @pytest.mark.parametrize("gate,language", [("mlp", "step"), ("sink", "step"), ("mlp", "prefix")])

@@ -17,9 +17,13 @@ def test_expert_solves_lite_task_on_a_few_seeds(task):
     env = cached_env(task)
     for seed in (0, 1, 2):
         t0 = time.perf_counter()
-        res = run_expert_episode(env, seed=seed)
+        flags = []  # (memory_needed, success) per step: the evaluator's "reached decision" reads the first
+        res = run_expert_episode(env, seed=seed, on_step=lambda e, o, i: flags.append((i["memory_needed"], i["success"])))
         assert res.success, f"{task} seed {seed}: expert failed after {res.steps} steps"
         assert res.steps < env.unwrapped.horizon
+        first_needed = next((k for k, (m, _) in enumerate(flags) if m), None)
+        first_success = next(k for k, (_, s) in enumerate(flags) if s)
+        assert first_needed is not None and first_needed < first_success, f"{task}: memory_needed never came first"
     assert time.perf_counter() - t0 < 30  # lite expert episodes are short (target < 10 s on a quiet core)
 
 

@@ -42,14 +42,10 @@ class TrainEvalResult:
     seconds_eval: float
 
 
-def train_and_evaluate(policy: str, task: str, variant: str, dataset: Path, runs_dir: Path, run_name: str, *,
-                       recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch16",
-                       seed: int = 0, trials: int = 20, eval_seeds: tuple[int, ...] = (0,), num_envs: int = 2,
-                       videos: int = 1, eval_dir: Path | None = None) -> TrainEvalResult:
-    from .evaluate import Checkpoint, evaluate_checkpoint, write_report
-    from .evaluation.runner import RolloutConfig
+def run_config_for(policy: str, dataset: Path, runs_dir: Path, run_name: str, *, recipe: str = "quickstart.yaml",
+                   overrides: list[str] = (), encoder_id: str = "patch16", seed: int = 0):
+    """The RunConfig of one pipeline training run: the recipe file plus the pipeline's overrides."""
     from .run_config import RunConfig
-    from .train import train
 
     recipe_path = configs_dir() / recipe if not Path(recipe).exists() else Path(recipe)
     if not recipe_path.exists():
@@ -57,11 +53,69 @@ def train_and_evaluate(policy: str, task: str, variant: str, dataset: Path, runs
     all_overrides = [f"name={run_name}", f"output_dir={runs_dir}", f"seed={seed}", f"model.policy={policy}",
                      f"data.path={dataset}", f"data.encoder_id={encoder_id}", *overrides]
     # prism-nomem keeps its registered n=1 on the same windows (run_config's memory-budget rule)
-    t0 = time.perf_counter()
-    policy_dir = train(RunConfig.load(recipe_path, all_overrides))
-    seconds_train = time.perf_counter() - t0
+    return RunConfig.load(recipe_path, all_overrides)
 
-    eval_dir = Path(eval_dir or Path(runs_dir) / run_name / "eval")
+
+def _train_in_child(run_config) -> tuple[str, float]:
+    from .train import train
+
+    t0 = time.perf_counter()
+    return str(train(run_config)), time.perf_counter() - t0
+
+
+def train_in_parallel(run_configs: list, processes: int = 2) -> list[tuple[Path, float]]:
+    """Train several runs at once, each in its own process (spawned, so no torch state is forked),
+    with one progress bar per run read from its metrics log. Returns (policy_dir, seconds) per
+    run. Each run resumes from its own checkpoints, so an interrupted call loses no finished work.
+    With ``processes=1`` the runs train one after the other in this process."""
+    from .train import train
+
+    if processes <= 1 or len(run_configs) <= 1:
+        out = []
+        for rc in run_configs:
+            t0 = time.perf_counter()
+            out.append((train(rc), time.perf_counter() - t0))
+        return out
+
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm.auto import tqdm
+
+    children = [rc.with_overrides(["train.progress=false"]) for rc in run_configs]
+    bars = [tqdm(total=rc.train.max_steps, desc=f"train {rc.name}", position=i, leave=True, unit="step")
+            for i, rc in enumerate(children)]
+    with ProcessPoolExecutor(max_workers=processes, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(_train_in_child, rc) for rc in children]
+        while not all(f.done() for f in futures):
+            time.sleep(2.0)
+            for bar, rc in zip(bars, children):
+                bar.n = _last_logged_step(Path(rc.output_dir) / rc.name / "metrics.jsonl")
+                bar.refresh()
+        results = [f.result() for f in futures]  # re-raises a child's error here
+    for bar, rc in zip(bars, children):
+        bar.n = rc.train.max_steps
+        bar.close()
+    return [(Path(d), s) for d, s in results]
+
+
+def _last_logged_step(path: Path) -> int:
+    try:
+        with open(path, "rb") as f:
+            lines = f.read().splitlines()
+        return int(json.loads(lines[-1])["step"]) if lines else 0
+    except (OSError, ValueError, KeyError, IndexError):
+        return 0
+
+
+def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path, eval_dir: Path, *, trials: int = 20,
+                    eval_seeds: tuple[int, ...] = (0,), num_envs: int = 2, videos: int = 1) -> tuple[dict, float]:
+    """Closed-loop evaluation of a trained policy; a finished evaluation with the same settings is
+    read back instead of rerun. Returns (RolloutResult.to_dict(), seconds)."""
+    from .evaluate import Checkpoint, evaluate_checkpoint, write_report
+    from .evaluation.runner import RolloutConfig
+
+    eval_dir = Path(eval_dir)
     result_file = eval_dir / "eval.json"
     settings = {"checkpoint": str(policy_dir), "task": task, "variant": variant, "trials": trials,
                 "eval_seeds": list(eval_seeds)}
@@ -69,7 +123,7 @@ def train_and_evaluate(policy: str, task: str, variant: str, dataset: Path, runs
     if result_file.exists():
         saved = json.loads(result_file.read_text())
         if saved.get("settings") == settings:
-            return TrainEvalResult(policy, task, policy_dir, saved["tasks"][task], seconds_train, 0.0)
+            return saved["tasks"][task], 0.0
     ckpt = Checkpoint.load(policy_dir)
     ckpt.check_task(task)
     ckpt.check_layout(task, variant, 128)
@@ -78,4 +132,21 @@ def train_and_evaluate(policy: str, task: str, variant: str, dataset: Path, runs
     rollout = evaluate_checkpoint(ckpt, cfg)
     write_report([rollout], eval_dir, result_file, policy, str(policy_dir), ckpt.memory_stride,
                  extra={"settings": settings})
-    return TrainEvalResult(policy, task, policy_dir, rollout.to_dict(), seconds_train, time.perf_counter() - t0)
+    return rollout.to_dict(), time.perf_counter() - t0
+
+
+def train_and_evaluate(policy: str, task: str, variant: str, dataset: Path, runs_dir: Path, run_name: str, *,
+                       recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch16",
+                       seed: int = 0, trials: int = 20, eval_seeds: tuple[int, ...] = (0,), num_envs: int = 2,
+                       videos: int = 1, eval_dir: Path | None = None) -> TrainEvalResult:
+    from .train import train
+
+    rc = run_config_for(policy, dataset, runs_dir, run_name, recipe=recipe, overrides=overrides,
+                        encoder_id=encoder_id, seed=seed)
+    t0 = time.perf_counter()
+    policy_dir = train(rc)
+    seconds_train = time.perf_counter() - t0
+    result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
+                                           Path(eval_dir or Path(runs_dir) / run_name / "eval"), trials=trials,
+                                           eval_seeds=eval_seeds, num_envs=num_envs, videos=videos)
+    return TrainEvalResult(policy, task, policy_dir, result, seconds_train, seconds_eval)

@@ -35,6 +35,7 @@ class QuickstartConfig:
     encoder_id: str = "patch4"
     recipe: str = "quickstart.yaml"
     train_overrides: list[str] = field(default_factory=list)
+    train_processes: int = 2  # the two policies train side by side (one torch thread each)
     eval_trials: int = 20
     eval_seeds: tuple[int, ...] = (0,)
     num_envs: int = 2
@@ -45,7 +46,7 @@ class QuickstartConfig:
     def __post_init__(self) -> None:
         self.out = Path(self.out)
         self.eval_seeds = tuple(self.eval_seeds)
-        for name in ("episodes", "workers", "eval_trials", "num_envs"):
+        for name in ("episodes", "workers", "eval_trials", "num_envs", "train_processes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -67,7 +68,7 @@ def run_quickstart(cfg: QuickstartConfig) -> dict:
     import remembench
 
     from .evaluation.report import markdown_table, plot_gate_trace
-    from .pipeline import prepare_data, train_and_evaluate
+    from .pipeline import evaluate_policy, prepare_data, run_config_for, train_in_parallel
 
     if cfg.task not in remembench.available_tasks():
         raise ValueError(f"unknown task {cfg.task!r}; available: {', '.join(remembench.available_tasks())}")
@@ -79,24 +80,32 @@ def run_quickstart(cfg: QuickstartConfig) -> dict:
                            seed=cfg.collect_seed, encoder_id=cfg.encoder_id)
     timings = {"data_s": time.perf_counter() - t0}
     rows, evals, traces = [], {}, {}
-    for name in POLICIES:
-        _stage(f"train {name}, then evaluate it: {cfg.eval_trials * len(cfg.eval_seeds)} closed-loop trials")
-        r = train_and_evaluate(name, cfg.task, cfg.variant, dataset, cfg.out / "runs", name, recipe=cfg.recipe,
-                               overrides=cfg.train_overrides, encoder_id=cfg.encoder_id, trials=cfg.eval_trials,
-                               eval_seeds=cfg.eval_seeds, num_envs=cfg.num_envs, videos=cfg.videos,
-                               eval_dir=cfg.out / "eval" / name)
-        timings[f"train_{name}_s"], timings[f"eval_{name}_s"] = r.seconds_train, r.seconds_eval
-        evals[name] = {"success": r.result["success"], "trials": r.result["trials"],
-                       "successes": r.result["successes"], "checkpoint": str(r.policy_dir)}
-        rows.append({"policy": name, **r.result})
-        traces[name] = r.result.get("gate_trace", [])
+    _stage(f"train {' and '.join(POLICIES)} with the same recipe, data and seed"
+           + (f", {cfg.train_processes} at a time in parallel processes" if cfg.train_processes > 1 else ""))
+    run_configs = [run_config_for(name, dataset, cfg.out / "runs", name, recipe=cfg.recipe,
+                                  overrides=cfg.train_overrides, encoder_id=cfg.encoder_id) for name in POLICIES]
+    t1 = time.perf_counter()
+    trained = train_in_parallel(run_configs, processes=cfg.train_processes)
+    timings["train_s"] = time.perf_counter() - t1  # wall time of the stage (the runs overlap)
+    train_seconds = {name: seconds for name, (_, seconds) in zip(POLICIES, trained)}
+    for name, (policy_dir, _) in zip(POLICIES, trained):
+        _stage(f"evaluate {name}: {cfg.eval_trials * len(cfg.eval_seeds)} closed-loop trials")
+        result, seconds = evaluate_policy(name, cfg.task, cfg.variant, policy_dir, cfg.out / "eval" / name,
+                                          trials=cfg.eval_trials, eval_seeds=cfg.eval_seeds, num_envs=cfg.num_envs,
+                                          videos=cfg.videos)
+        timings[f"eval_{name}_s"] = seconds
+        evals[name] = {"success": result["success"], "trials": result["trials"], "successes": result["successes"],
+                       "reached_decision": result.get("reached_decision"), "checkpoint": str(policy_dir)}
+        rows.append({"policy": name, **result})
+        traces[name] = result.get("gate_trace", [])
     table = markdown_table(rows)
     plot_success(evals, cfg.out / "success.png", f"{cfg.task}-{cfg.variant}")
     plot_gate_trace(traces, cfg.out / "gate_trace.png", title=f"mean gate per step, {cfg.task}-{cfg.variant}")
     out = {"task": cfg.task, "variant": cfg.variant, "policies": evals,
            "memory_gain": evals["prism"]["success"] - evals["prism-nomem"]["success"],
            "episodes": cfg.episodes, "eval_seeds": list(cfg.eval_seeds), "encoder_id": cfg.encoder_id,
-           "smoke": cfg.smoke, "timings_s": timings, "total_s": sum(timings.values()),
+           "smoke": cfg.smoke, "timings_s": timings, "train_seconds_per_policy": train_seconds,
+           "total_s": time.perf_counter() - t0,
            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}}
     print("\n" + table)
     print(f"memory gain (prism - prism-nomem): {out['memory_gain']:+.2f}   total {out['total_s'] / 60:.1f} min")
@@ -129,6 +138,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, help="demonstrations to collect (default 60; --smoke: 3)")
     p.add_argument("--trials", type=int, help="closed-loop trials per policy (default 20; --smoke: 2)")
     p.add_argument("--workers", type=int, default=2, help="collection processes")
+    p.add_argument("--train-processes", type=int, default=2,
+                   help="policies trained at once, one process and one torch thread each (default 2; 1: in turn)")
     p.add_argument("--encoder", help="frozen encoder id for the feature cache (default patch4)")
     p.add_argument("--out", type=Path, default=Path("outputs/quickstart"), help="output folder")
     p.add_argument("--json", type=Path, help="result file (default: <out>/result.json)")
@@ -137,7 +148,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    kw = dict(task=args.task, workers=args.workers, out=args.out)
+    kw = dict(task=args.task, workers=args.workers, out=args.out, train_processes=args.train_processes)
     if args.episodes:
         kw["episodes"] = args.episodes
     if args.trials:

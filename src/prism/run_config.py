@@ -123,6 +123,9 @@ class DataConfig:
     text_dim: int | None = None
     in_memory: bool = False
     window_stride: int = 1
+    # "every-step": a window ends at every window_stride-th control step; "cover": the fewest
+    # windows that supervise every step (short demos: one whole-demo window per stride phase)
+    windows: str = "every-step"
     num_workers: int = 0
     cache_dir: str | None = None      # feature-cache folder (default: beside the dataset)
     rebuild_cache: bool = False       # rebuild a stale feature cache instead of failing
@@ -135,6 +138,8 @@ class DataConfig:
             _positive_int("data", name, getattr(self, name), allow_none=True)
         for name in ("memory_stride", "window_stride"):
             _positive_int("data", name, getattr(self, name))
+        _check(self.windows in ("every-step", "cover"),
+               f"data.windows must be 'every-step' or 'cover', got {self.windows!r}")
         _check(isinstance(self.num_workers, int) and self.num_workers >= 0,
                f"data.num_workers must be an integer >= 0, got {self.num_workers!r}")
 
@@ -143,6 +148,7 @@ class DataConfig:
                     chunk_size=chunk_size, state_keys=None if self.state_keys is None else list(self.state_keys),
                     cameras=None if self.cameras is None else list(self.cameras), text_dim=text_dim,
                     in_memory=self.in_memory, window_stride=self.window_stride,
+                    **({"windows": self.windows} if self.windows != "every-step" else {}),
                     # only when set, so a custom dataset needs just the interface's arguments
                     **({"cache_dir": self.cache_dir} if self.cache_dir is not None else {}),
                     **({"rebuild_cache": True} if self.rebuild_cache else {}))

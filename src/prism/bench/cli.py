@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="subset of protocols to run")
     eff.add_argument("--archs", nargs="+", help="architectures to sweep (default prism full hybrid; "
                      "'prism+ckpt' = prism with checkpoint_local=True)")
+    eff.add_argument("--attention", choices=["sdpa", "math"], default="sdpa",
+                     help="attention kernel for every architecture: fused SDPA (default; memory linear in "
+                          "length) or 'math', materialising softmax(QK^T) (standard attention, quadratic memory)")
     eff.add_argument("--no-other-policies", action="store_true",
                      help="skip the n=max streaming record of every other registered policy")
 
@@ -50,8 +53,9 @@ def run(args: argparse.Namespace) -> int:
         s.archs = tuple(args.archs)
     if args.no_other_policies:
         s.other_policies = False
+    s.attention = args.attention
     print(f"efficiency benchmark: n={list(s.memory_steps)} tokens/camera={s.tokens_per_camera} "
-          f"device={args.device} threads={s.threads}")
+          f"device={args.device} threads={s.threads} attention={s.attention}")
     result = eff.run_efficiency(s)
     png = eff.write_result(result, args.json)
     print("summary (prism / full at n=%s):" % result["summary"].get("n"))

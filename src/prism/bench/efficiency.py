@@ -31,7 +31,7 @@ import torch
 
 from ..policies import available_policies, make_policy
 from ..policies.prism import PrismPolicy
-from ..nn.attention import TokenMeta
+from ..nn.attention import TokenMeta, attention_impl
 from .memory import PeakMemory
 from .streaming import random_observation, streaming_cost
 
@@ -61,6 +61,7 @@ class EfficiencySettings:
     device: str = "cpu"
     threads: int = 1
     quick: bool = False
+    attention: str = "sdpa"  # "math": every Attention materialises its scores (see nn.attention.attention_impl)
 
     @classmethod
     def quick_settings(cls, device: str = "cpu", threads: int = 1) -> "EfficiencySettings":
@@ -200,6 +201,11 @@ def _record(arch, n, cfg, protocol, result, params, **extra) -> dict:
 
 
 def run_efficiency(settings: EfficiencySettings, progress=print) -> dict:
+    with attention_impl(settings.attention):
+        return _run_efficiency(settings, progress)
+
+
+def _run_efficiency(settings: EfficiencySettings, progress=print) -> dict:
     torch.set_num_threads(settings.threads)
     device = torch.device(settings.device)
     records = []

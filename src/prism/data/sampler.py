@@ -2,7 +2,8 @@
 
 ``HistoryDataset`` is a map-style ``torch.utils.data.Dataset``. Item i is a window that ends
 at one control step t of one demo (every control step, or every ``window_stride``-th, so
-windows start anywhere, mid-episode included). With T = ``memory_steps`` and
+windows start anywhere, mid-episode included; or, with ``windows="cover"``, the few windows
+that cover every step once or twice, see ``cover_window_ends``). With T = ``memory_steps`` and
 s = ``memory_stride`` its memory steps sit at control steps
 
     t_j = t - (T-1-j)*s,   j = 0..T-1        (t_{T-1} = t)
@@ -76,6 +77,32 @@ def _front_padded(rows: np.ndarray, pads: int, dtype) -> np.ndarray:
     return out
 
 
+WINDOW_MODES = ("every-step", "cover")
+
+
+def cover_window_ends(length: int, memory_steps: int, memory_stride: int) -> np.ndarray:
+    """End steps of the fewest windows that supervise every control step of a demo, each step
+    with at least T/2 memory steps of history (or all of it, near the start).
+
+    For each stride phase r the last window ends at the demo's last step of that phase; earlier
+    ones end half a window (T*s/2 control steps) before the previous one, until a window reaches
+    the demo's start. A demo shorter than the window thus gives s windows, one per phase, each the
+    whole demo: no window is mostly start padding and late steps weigh as much as early ones
+    (with "every-step" windows, a step near the end of a short demo is in few windows and a step
+    near its start in all of them)."""
+    T, s = memory_steps, memory_stride
+    hop = max(s, (T // 2) * s)
+    ends = []
+    for r in range(min(s, length)):
+        e = length - 1 - r
+        while e >= 0:
+            ends.append(e)
+            if e - (T - 1) * s <= 0:  # this window already starts at (or before) the demo's start
+                break
+            e -= hop
+    return np.array(sorted(ends), dtype=np.int64)
+
+
 class HistoryDataset(Dataset):
     """Windows of ``memory_steps`` memory steps (stride ``memory_stride``) with H-step chunk targets.
 
@@ -87,13 +114,17 @@ class HistoryDataset(Dataset):
     def __init__(self, path: str | Path, *, encoder_id: str | None = None, memory_steps: int,
                  memory_stride: int = 1, chunk_size: int = 32, state_keys: list[str] | None = None,
                  cameras: list[str] | None = None, text_dim: int = 384, in_memory: bool = False,
-                 window_stride: int = 1, cache_dir: str | Path | None = None, rebuild_cache: bool = False):
+                 window_stride: int = 1, windows: str = "every-step", cache_dir: str | Path | None = None,
+                 rebuild_cache: bool = False):
         self.path = Path(path)
         self.encoder_id = encoder_id
         self.memory_steps = _positive_int("memory_steps", memory_steps)
         self.memory_stride = _positive_int("memory_stride", memory_stride)
         self.chunk_size = _positive_int("chunk_size", chunk_size)
         self.window_stride = _positive_int("window_stride", window_stride)
+        if windows not in WINDOW_MODES:
+            raise ValueError(f"HistoryDataset: windows must be one of {list(WINDOW_MODES)}, got {windows!r}")
+        self.windows = windows
         self.text_dim = _positive_int("text_dim", text_dim)
         self.in_memory = bool(in_memory)
         if not self.path.is_file():
@@ -146,7 +177,10 @@ class HistoryDataset(Dataset):
         self._demo_file = None
         self._demo_pid = -1
 
-        starts = [np.arange(0, n, self.window_stride, dtype=np.int64) for n in self._lengths]
+        if windows == "cover":
+            starts = [cover_window_ends(int(n), self.memory_steps, self.memory_stride) for n in self._lengths]
+        else:
+            starts = [np.arange(0, n, self.window_stride, dtype=np.int64) for n in self._lengths]
         self._win_demo = np.concatenate([np.full(len(s), i, np.int64) for i, s in enumerate(starts)])
         self._win_t = np.concatenate(starts)
         self._stats: dict | None = None

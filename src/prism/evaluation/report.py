@@ -28,11 +28,15 @@ def category_table(results: Iterable[RolloutResult], categories: dict[str, str])
 
 
 def markdown_table(rows: list[dict], categories: dict[str, dict] | None = None) -> str:
-    """rows: {"policy", "task", "success", "successes", "trials"}."""
-    lines = ["| policy | task | success | trials |", "|---|---|---|---|"]
+    """rows: {"policy", "task", "success", "successes", "trials"[, "reached_decision"]}.
+
+    "reached decision" counts trials that got to the task's memory-dependent choice: failures
+    before it are manipulation failures, failures after it are wrong or unfinished choices."""
+    lines = ["| policy | task | success | reached decision | trials |", "|---|---|---|---|---|"]
     for r in rows:
         s = "n/a" if math.isnan(r["success"]) else f"{r['success']:.2f} ({r['successes']}/{r['trials']})"
-        lines.append(f"| {r.get('policy', '')} | {r['task']} | {s} | {r['trials']} |")
+        d = f"{r['reached_decision']}/{r['trials']}" if "reached_decision" in r else "n/a"
+        lines.append(f"| {r.get('policy', '')} | {r['task']} | {s} | {d} | {r['trials']} |")
     if categories:
         lines += ["", "| category | success | trials |", "|---|---|---|"]
         for cat, c in sorted(categories.items()):

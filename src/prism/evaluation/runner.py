@@ -57,6 +57,9 @@ class TrialResult:
     attempts: int = 1
     error: str | None = None
     memory_value: object = None  # the task's memory variable this trial (from info; for analysis only)
+    # the episode reached a decision step (the task's info flag): a failure that never got there is
+    # a manipulation failure, one that did is a wrong (or unfinished) memory-dependent choice
+    reached_decision: bool = False
 
 
 @dataclass
@@ -82,6 +85,7 @@ class RolloutResult:
         return {"task": self.task, "variant": self.variant, "agent": self.agent, "success": self.success_rate,
                 "successes": sum(t.success for t in done), "trials": len(done),
                 "failed_trials": len(self.trials) - len(done),
+                "reached_decision": sum(t.reached_decision for t in done),
                 "seeds": [t.seed for t in self.trials], "per_trial": [asdict(t) for t in self.trials],
                 "gate_trace": self.gate_trace}
 
@@ -171,6 +175,7 @@ def _run_wave(agent, pool: _Pool, wave: list[tuple[int, int]], cfg: RolloutConfi
     infos: list[dict | None] = [None] * n
     active = [True] * n
     success = [False] * n
+    decided = [False] * n
     steps = [0] * n
     errors: list[str | None] = [None] * n
     frames: list[list[np.ndarray]] = [[] for _ in range(n)]
@@ -227,11 +232,13 @@ def _run_wave(agent, pool: _Pool, wave: list[tuple[int, int]], cfg: RolloutConfi
                 obs[i], infos[i] = o, info
                 steps[i] += 1
                 success[i] |= bool(info.get("success", False))
+                decided[i] |= bool(info.get("memory_needed", info.get("decision_step", False)))
                 if record_video and (f := _frame(o)) is not None:
                     frames[i].append(f)
                 if term or trunc or success[i] or (horizon is not None and steps[i] >= horizon):
                     active[i] = False
     trials = [(TrialResult(seed, success[i] and errors[i] is None, steps[i], error=errors[i],
-                           memory_value=_plain((infos[i] or {}).get("memory_value"))), frames[i])
+                           memory_value=_plain((infos[i] or {}).get("memory_value")),
+                           reached_decision=decided[i]), frames[i])
               for i, (seed, _) in enumerate(wave)]
     return {"trials": trials, "gate_trace": gate_trace if isinstance(agent, PolicyAgent) else []}

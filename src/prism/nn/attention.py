@@ -18,6 +18,48 @@ from torch import Tensor, nn
 
 
 # --------------------------------------------------------------------------------------------
+# Attention kernel: fused SDPA (default) or materialising softmax(QK^T)V
+# --------------------------------------------------------------------------------------------
+ATTENTION_IMPLS = ("sdpa", "math")
+_attention_impl = "sdpa"
+
+
+class attention_impl:
+    """Context manager choosing how every Attention layer computes its scores.
+
+    "sdpa" (default): ``F.scaled_dot_product_attention``, which picks a fused kernel (flash or
+    memory-efficient: memory linear in sequence length). "math": the scores and the softmax are
+    materialised as (B, H, Lq, Lk) tensors, memory quadratic in sequence length. Both give the same
+    outputs; "math" exists to reproduce efficiency protocols that compare with standard attention.
+    """
+
+    def __init__(self, impl: str):
+        if impl not in ATTENTION_IMPLS:
+            raise ValueError(f"attention impl must be one of {ATTENTION_IMPLS}, got {impl!r}")
+        self.impl = impl
+
+    def __enter__(self):
+        global _attention_impl
+        self._prev, _attention_impl = _attention_impl, self.impl
+        return self
+
+    def __exit__(self, *exc):
+        global _attention_impl
+        _attention_impl = self._prev
+        return False
+
+
+def _math_attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None, is_causal: bool, scale: float) -> Tensor:
+    scores = (q @ k.transpose(-2, -1)) * scale
+    if is_causal:
+        lq, lk = scores.shape[-2:]
+        mask = torch.ones(lq, lk, dtype=torch.bool, device=q.device).tril(lk - lq)
+    if mask is not None:
+        scores = scores.masked_fill(~mask, float("-inf")) if mask.dtype == torch.bool else scores + mask
+    return scores.softmax(-1) @ v
+
+
+# --------------------------------------------------------------------------------------------
 # Rotary position embedding over time
 # --------------------------------------------------------------------------------------------
 def rope_angles(positions: Tensor, dim: int, base: float = 10000.0) -> tuple[Tensor, Tensor]:
@@ -235,8 +277,11 @@ class Attention(nn.Module):
                     mask = mask.tril(lk - lq)
                 is_causal = False
             mask = torch.cat([torch.ones_like(mask[..., :1]).expand(*mask.shape[:-1], 1), mask], dim=-1)
-        z = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal and mask is None,
-                                           scale=self.scale)
+        if _attention_impl == "math":
+            z = _math_attention(q, k, v, mask, is_causal and mask is None, self.scale)
+        else:
+            z = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal and mask is None,
+                                               scale=self.scale)
         z = z.transpose(1, 2).reshape(b, lq, -1)
         if self.gate is not None:
             g = self.gate(x)

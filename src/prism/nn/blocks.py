@@ -37,3 +37,10 @@ class Block(nn.Module):
         x = x + self.drop(self.attn(h, rope_q=rope, rope_k=rope, mask=mask, is_causal=is_causal,
                                     cache=cache, meta=meta))
         return x + self.ffn(self.norm_ffn(x))
+
+    def forward_last(self, x: Tensor) -> Tensor:
+        """The block's output for the last token only, attending (unmasked) over all of x: equal to
+        ``forward(x)[:, -1:]`` at a fraction of the activations when only that token is read."""
+        h = self.norm_attn(x)
+        y = x[:, -1:] + self.drop(self.attn(h[:, -1:], context=h))
+        return y + self.ffn(self.norm_ffn(y))

@@ -136,9 +136,12 @@ class PrismPolicy(Policy):
     def _fuse(self, local: Tensor, global_out: Tensor) -> Tensor:
         """Broadcast the step's global output to its local tokens; return the last token."""
         x = local + self.broadcast(global_out.mean(dim=1, keepdim=True))
-        for blk in self.fusion:
+        if not len(self.fusion):
+            return x[:, -1]
+        for blk in self.fusion[:-1]:
             x = blk(x)
-        return x[:, -1]
+        # the head reads only the last token, so the last block computes only its row
+        return self.fusion[-1].forward_last(x)[:, 0]
 
     # ------------------------------------------------------------------ backbone API -------
     def encode(self, tokens: Tensor, prefix: Tensor | None, timestep: Tensor, step_pad: Tensor) -> Tensor:

@@ -54,6 +54,11 @@ class WashTaskEnv(KitchenTaskEnv):
         no longer shows where it reached before)."""
         return self.still_steps >= STILL_STEPS
 
+    def out_of_sink(self) -> bool:
+        """Washed fruit carried up and out of the basin (held, above the counter top)."""
+        p = self.object_pos(self.fruit)
+        return self.gripper_holding(self.fruit) and p[2] > TOP_Z + 0.05 and not self.sink.contains(p)
+
     @property
     def washed(self) -> bool:
         return self.washed_steps >= WASH_STEPS
@@ -122,6 +127,9 @@ class WashAndReturnToContainer(WashTaskEnv):
         # washed and lifted out of the sink, not yet back: the two empty saucers look the same
         return self.washed and self.on_saucer() is None and self.lifted_out()
 
+    def memory_needed(self):
+        return self.washed and self.on_saucer() is None and self.out_of_sink()
+
 
 class WashAndReturnToOriginalSpot(WashTaskEnv):
     """The fruit starts on the bare counter at one of a few spots and must return to that spot (4 cm)."""
@@ -165,3 +173,6 @@ class WashAndReturnToOriginalSpot(WashTaskEnv):
 
     def decision_step(self):
         return self.washed and self.lifted_out()
+
+    def memory_needed(self):
+        return self.washed and self.out_of_sink()

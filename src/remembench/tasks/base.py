@@ -155,6 +155,9 @@ class KitchenTaskEnv(ManipulationEnv):
     # ----- per step -----
     def _post_action(self, action):
         self.t += 1
+        for fx in self.fixtures.values():
+            if hasattr(fx, "update"):  # mechanisms (a microwave's latch) act once per control step
+                fx.update(self.sim)
         self.task_step()
         self.update_fixture_visuals()
         return super()._post_action(action)
@@ -181,6 +184,12 @@ class KitchenTaskEnv(ManipulationEnv):
 
     def decision_step(self) -> bool:
         raise NotImplementedError
+
+    def memory_needed(self) -> bool:
+        """A looser decision_step for analysing any agent's progress (info["memory_needed"]): the
+        episode is at the memory-dependent choice. decision_step() can wait for the expert's own
+        pauses (arm at rest), which a learned policy need not make; tasks override this when so."""
+        return self.decision_step()
 
     @property
     def num_choices(self) -> int:
