@@ -19,6 +19,7 @@ data:
   memory_stride: 4
   chunk_size: 16
   in_memory: true
+  windows: cover        # whole-demo windows (one per stride phase): late steps weigh as much as early ones
 train:
   max_steps: 1200
   batch_size: 8
@@ -27,7 +28,7 @@ train:
   warmup_steps: 50
   grad_clip: 1.0
   augment:
-    proprio_noise_std: 0.005
+    proprio_noise_std: 0.01  # also blurs per-demo details (e.g. the grasp's exact yaw) a policy could memorise
   device: cpu
   threads: 1
   log_every: 20

@@ -52,6 +52,27 @@ def test_windows_end_at_every_step(demos):
         ds[17]
 
 
+def test_cover_windows_supervise_every_step_with_little_padding(demos):
+    from prism.data.sampler import cover_window_ends
+
+    # demos of 10 and 7 steps, T=4, s=3: a window spans 10 control steps
+    ds = _ds(demos, windows="cover")
+    wins = [ds.window(i) for i in range(len(ds))]
+    assert wins == [("demo_0", 7), ("demo_0", 8), ("demo_0", 9), ("demo_1", 4), ("demo_1", 5), ("demo_1", 6)]
+    # every control step of every demo is a supervised memory step of some window
+    for demo, n in (("demo_0", 10), ("demo_1", 7)):
+        covered = {t - j * 3 for d, t in wins if d == demo for j in range(4) if t - j * 3 >= 0}
+        assert covered == set(range(n))
+    # long demos: windows half a window apart per phase, the first one reaching the start
+    ends = cover_window_ends(100, memory_steps=8, memory_stride=2)
+    assert ends.max() == 99 and 98 in ends and len(ends) == 2 * 12  # 99, 91, ..., 11 (and 98, ..., 10)
+    steps = [e - 2 * j for e in ends for j in range(8) if e - 2 * j >= 0]
+    assert set(steps) == set(range(100))
+    assert np.bincount(steps).max() <= 2  # no step is weighted more than twice
+    with pytest.raises(ValueError, match="windows must be one of"):
+        _ds(demos, windows="random")
+
+
 def test_window_with_start_padding_matches_hand_computed_indices(demos):
     # T=4, s=3, window ending at t=4: memory steps at -5, -2, 1, 4 -> two padded steps.
     item = _window(_ds(demos), "demo_0", 4)

@@ -29,7 +29,7 @@ POLICIES = ("prism", "prism-nomem")
 class QuickstartConfig:
     task: str = DEFAULT_TASK
     variant: str = "lite"
-    episodes: int = 60
+    episodes: int = 160
     workers: int = 2
     collect_seed: int = 0
     encoder_id: str = "patch4"
@@ -135,7 +135,7 @@ def plot_success(evals: dict, path: Path, title: str) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default=DEFAULT_TASK, help=f"lite ReMemBench task (default {DEFAULT_TASK})")
-    p.add_argument("--episodes", type=int, help="demonstrations to collect (default 60; --smoke: 3)")
+    p.add_argument("--episodes", type=int, help="demonstrations to collect (default 160; --smoke: 3)")
     p.add_argument("--trials", type=int, help="closed-loop trials per policy (default 20; --smoke: 2)")
     p.add_argument("--workers", type=int, default=2, help="collection processes")
     p.add_argument("--train-processes", type=int, default=2,
