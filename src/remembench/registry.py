@@ -16,9 +16,9 @@ TASKS = {
     "RelocateBowls": ("remembench.tasks.object_set", "RelocateBowls"),
 }
 VARIANTS = ("lite", "full")
-# built but not yet certified (the expert fails with two items): make() builds them by name, but they
-# are left out of available_tasks() (and so of `remembench list`, tests and `certify all`)
-EXPERIMENTAL = {"MicrowaveBreadsticks"}
+# built but not yet certified: make() builds them by name, but they are left out of available_tasks()
+# (and so of `remembench list`, tests and `certify all`)
+EXPERIMENTAL: set[str] = set()
 
 
 def _implemented(name: str) -> bool:

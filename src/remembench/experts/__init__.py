@@ -12,6 +12,7 @@ EXPERTS = {
     "WashAndReturnToContainer": ("remembench.experts.wash", "WashAndReturnToContainerExpert"),
     "WashAndReturnToOriginalSpot": ("remembench.experts.wash", "WashAndReturnToOriginalSpotExpert"),
     "MicrowaveBreadsticks": ("remembench.experts.object_set", "MicrowaveBreadsticksExpert"),
+    "RelocateBowls": ("remembench.experts.object_set", "RelocateBowlsExpert"),
 }
 
 

@@ -5,55 +5,108 @@ from __future__ import annotations
 import numpy as np
 
 from remembench.experts.base import Expert
-from remembench.experts.skills import GRIPPER_CLOSED
+from remembench.experts.skills import GRIPPER_CLOSED, GRIPPER_OPEN
 from remembench.tasks.layout import TOP_Z
-from remembench.tasks.object_set import HOME, SOURCE_XY
+from remembench.tasks.object_set import CLOSED, HOME
 
 CARRY_Z = TOP_Z + 0.17
+IN_FRONT = 0.09  # the hand lines up this far in front of the container before going in
+INSIDE_LIFT = 0.03  # carry height inside, above the put-down height (the wrist stays under the roof)
+PUSH_RADIUS = 0.15  # where on the door the fingers push, from the hinge
+PUSH_CLEAR = 0.03  # finger centre to door face while pushing
+PUSH_BELOW_TOP = 0.025  # fingertips this far below the door's top edge: the hand itself passes over the door
 
 
 class _ObjectSetExpert(Expert):
-    """Memory: how many items are still on the source (counted once, in the cue window)."""
+    """Memory: how many items are still at the source (counted once, in the cue window)."""
 
     def plan(self):
         env, sk = self.env, self.skills
-        yield from sk.move([SOURCE_XY[0], SOURCE_XY[1], CARRY_Z], tol=0.02)
-        for _ in range(4):  # the cue: look at the plate and count
+        src = env.SOURCE
+        yield from sk.move([src[0], src[1], CARRY_Z], tol=0.02)
+        for _ in range(4):  # the cue: look at the source and count
             yield sk.hold()
         self.remember(env.remaining())
-        while True:
-            if self.memory <= 0:
-                break
-            names = [n for n in env.items() if env.on_plate(n)]
-            target = self.obj_pos(names[0]) if names else np.array([SOURCE_XY[0], SOURCE_XY[1], TOP_Z + 0.02])
-            yield from sk.move([target[0], target[1], CARRY_Z], tol=0.02)
-            yield from sk.pick(target, CARRY_Z, approach=0.04)
-            # side by side in the container, so the next one does not land on top of the last
-            inside = env.container.inside_pos(env.sim, 0) + [0, 0.03 - 0.055 * env.moved(), 0]
-            yield from sk.move([inside[0], inside[1], CARRY_Z], tol=0.025, max_speed=0.7)  # steady carry
-            yield from sk.place([inside[0], inside[1], inside[2] + 0.02], CARRY_Z, release_dz=0.0)
-            self.memory -= 1  # one fewer on the plate (counted, not seen: the plate is out of view)
+        while self.memory > 0:
+            names = [n for n in env.items() if env.at_source(n)]
+            if names:
+                target = self.obj_pos(names[0])
+            else:  # a wrong guess: reach for where an item would be (this fails the episode)
+                target = np.array([src[0], src[1], TOP_Z + 0.02])
+            for _ in range(3):  # the source is in view while picking: a slipped grasp is seen and retried
+                yield from sk.move([target[0], target[1], CARRY_Z], tol=0.02)
+                yield from sk.pick(target, CARRY_Z, approach=0.04)
+                names = [n for n in env.items() if env.at_source(n)]
+                if self.holding() or not names:
+                    break
+                target = self.obj_pos(names[0])
+            yield from self.put_inside(env.moved())
+            self.memory -= 1  # one fewer at the source (counted, not seen: the source is out of view)
             yield from sk.move(HOME, tol=0.006)
             for _ in range(8):
                 yield sk.hold(HOME)
             self.memory = self.recall()
-            if self.memory > 0:
-                continue
-            break
-        yield from self.close_container()
+        yield from self.close_door()
 
-    def close_container(self):
+    def put_inside(self, k: int):
+        """Carry the held item in through the open front to slot k, put it down, back out."""
         env, sk = self.env, self.skills
-        dr = env.container
-        h = dr.handle_pos(env.sim, 0)
+        box = env.container
+        y_local = env.slot_local(k)[1]
+        xy = box.inside_point(*env.slot_local(k))
+        z_put = env.floor_z + self.held_half_height() + 0.004
+        z_in = z_put + INSIDE_LIFT
+        front = box.front_point(y_local, IN_FRONT)
+        # turn the hand square to the container (it is 21 cm wide across the fingers) while carrying
+        upright = sk.target_rot.copy()
+        c, s = np.cos(box.yaw), np.sin(box.yaw)
+        sk.target_rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ upright
+        yield from sk.move([front[0], front[1], z_in + 0.03], tol=0.02, max_speed=0.8)  # steady carry, down on the way
+        yield from sk.move([front[0], front[1], z_in], tol=0.01, max_speed=0.6)
+        yield from self.move_straight([xy[0], xy[1], z_in])  # in through the front: a few cm to spare each side
+        yield from sk.move([xy[0], xy[1], z_put], tol=0.006, max_speed=0.3)
+        yield from sk.set_gripper(GRIPPER_OPEN, steps=8)
+        yield from sk.move([xy[0], xy[1], z_in], tol=0.01, max_speed=0.5)
+        yield from self.move_straight([front[0], front[1], z_in], final_tol=0.02)
+        sk.target_rot = upright
+
+    def move_straight(self, target, step: float = 0.025, final_tol: float = 0.01):
+        """Go to ``target`` along the straight line, through waypoints (one long OSC move bows sideways)."""
+        sk = self.skills
+        start, target = sk.eef_pos(), np.asarray(target, float)
+        n = max(1, int(np.ceil(np.linalg.norm(target - start) / step)))
+        for k in range(1, n + 1):
+            last = k == n
+            yield from sk.move(start + (target - start) * k / n, tol=final_tol if last else 0.012, budget=40 if last else 12,
+                               max_speed=0.5)
+
+    def holding(self) -> bool:
+        return any(self.env.gripper_holding(n) for n in self.env.items())
+
+    def held_half_height(self) -> float:
+        env = self.env
+        held = [n for n in env.items() if env.gripper_holding(n)]
+        return env.object_kinds[held[0]].half_height if held else 0.02
+
+    def close_door(self):
+        """Come over the open door to its outer face and push it shut along its arc."""
+        env, sk = self.env, self.skills
+        box = env.container
         sk.gripper = GRIPPER_CLOSED
-        front = np.array([h[0] - 0.04, h[1], h[2] + 0.005])
-        yield from sk.move([front[0], front[1], CARRY_Z - 0.05], tol=0.02)
-        yield from sk.move(front, tol=0.01)
-        closed_x = h[0] + dr.opening(env.sim, 0)
-        yield from sk.move([closed_x + 0.01, h[1], front[2]], tol=0.004, budget=60,
-                           until=lambda: dr.opening(env.sim, 0) < 0.0005)
-        yield from sk.move(sk.eef_pos() + [-0.05, 0, 0.03], tol=0.015, budget=20)
+        z = box.top_z + box.height - PUSH_BELOW_TOP
+        a0 = box.door_angle(env.sim, 0)
+        start = box.push_point(0, a0, PUSH_RADIUS, PUSH_CLEAR + 0.02)
+        yield from sk.move([sk.eef_pos()[0], sk.eef_pos()[1], z + 0.06], tol=0.02)
+        yield from sk.move([start[0], start[1], z + 0.06], tol=0.015)
+        yield from sk.move([start[0], start[1], z], tol=0.01, max_speed=0.5)
+        for a in np.linspace(a0, -0.08, 12):
+            p = box.push_point(0, max(a, -0.08), PUSH_RADIUS, PUSH_CLEAR - 0.01)
+            yield from sk.move([p[0], p[1], z], tol=0.012, budget=12, max_speed=0.5)
+        for _ in range(30):
+            if box.door_angle(env.sim, 0) < CLOSED / 2:
+                break
+            yield sk.hold()
+        yield from sk.move(sk.eef_pos() + [-0.06, 0, 0.04], tol=0.015, budget=20)
 
     def guess(self):
         # a guess of how many are left, made once: a guessed total count minus the one already moved
@@ -64,4 +117,8 @@ class _ObjectSetExpert(Expert):
 
 
 class MicrowaveBreadsticksExpert(_ObjectSetExpert):
+    pass
+
+
+class RelocateBowlsExpert(_ObjectSetExpert):
     pass

@@ -362,3 +362,297 @@ class Saucer(Fixture):
 
     def contains(self, pos) -> bool:
         return np.hypot(pos[0] - self.pos[0], pos[1] - self.pos[1]) < self.radius and abs(pos[2] - self.pos[2]) < 0.06
+
+
+@dataclass
+class _DoorBox(Fixture):
+    """A box standing on the counter, open at its front, with hinged doors.
+
+    Geometry is written in the box's own frame: origin at the footprint centre, +x from the front
+    (the opening) to the back, turned by ``yaw`` about z in the world so that the opening can face the
+    robot. A door hinged on the box's -y edge swings out and away to -y (a positive angle about +z); one
+    hinged on the +y edge swings the mirror way. At 90 degrees a door lies along -x beside the opening,
+    its outer face (the face that looks at the robot when closed) turned away from the box, so the opening
+    is clear and the door is shut by pushing that face back along its arc (``push_point``).
+    Doors stop on their joint limit at 0 with a 2 mm gap to the front, so closed doors never rub the box.
+    """
+
+    name: str
+    center: tuple[float, float]  # world x, y of the footprint centre
+    width: float = 0.30  # along the box's y
+    depth: float = 0.30  # along the box's x
+    height: float = 0.32
+    top_z: float = 0.90  # the counter top it stands on
+    yaw: float = 0.0  # rad; 0: the opening faces -x (the robot)
+    wall: float = 0.01
+    door_thickness: float = 0.015
+    max_angle: float = 1.75
+    open_threshold: float = 0.3
+    rgba: tuple = CABINET_RGBA
+    inner_rgba: tuple = (0.80, 0.78, 0.74, 1)
+    door_rgba: tuple = CABINET_RGBA
+    _door_adrs: list = field(default_factory=list, init=False, repr=False)
+
+    # --- frames ---
+    def _rot(self) -> np.ndarray:
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        return np.array([[c, -s], [s, c]])
+
+    def to_world(self, xy_local) -> np.ndarray:
+        """World xy of a point given in the box's frame."""
+        return np.asarray(self.center, float) + self._rot() @ np.asarray(xy_local, float)
+
+    def to_local(self, pos) -> np.ndarray:
+        """The box-frame xy of a world position."""
+        return self._rot().T @ (np.asarray(pos, float)[:2] - np.asarray(self.center, float))
+
+    def _quat(self) -> tuple:
+        return (np.cos(self.yaw / 2), 0.0, 0.0, np.sin(self.yaw / 2))
+
+    # --- geometry (box frame) ---
+    def door_spans(self) -> list[tuple[float, float]]:
+        """(hinge y, signed width) per door in the box frame: the door runs from its hinge toward +y if positive."""
+        raise NotImplementedError
+
+    def cavity(self) -> tuple[float, float, float, float, float, float]:
+        """x0, x1, y0, y1 (box frame), z0, z1 (world) of the open space inside, above the floor slab."""
+        d, w, t = self.depth, self.width, self.wall
+        return (-d / 2 + t, d / 2 - t, -w / 2 + t, w / 2 - t, self.top_z + t, self.top_z + self.height - t)
+
+    def build(self, worldbody):
+        d, w, h, t = self.depth, self.width, self.height, self.wall
+        root = mjcf.body(worldbody, self.name, pos=(*self.center, self.top_z), quat=self._quat())
+        mjcf.box(root, f"{self.name}_floor", (0, 0, t / 2), (d / 2, w / 2, t / 2), self.inner_rgba,
+                 friction="1 0.005 0.0001")
+        mjcf.box(root, f"{self.name}_roof", (0, 0, h - t / 2), (d / 2, w / 2, t / 2), self.rgba)
+        mjcf.box(root, f"{self.name}_back", (d / 2 - t / 2, 0, h / 2), (t / 2, w / 2, h / 2 - t), self.inner_rgba)
+        for s, tag in ((1, "l"), (-1, "r")):
+            mjcf.box(root, f"{self.name}_side{tag}", (0, s * (w / 2 - t / 2), h / 2), (d / 2, t / 2, h / 2 - t), self.rgba)
+        self.build_inside(root)
+        for i, (hinge_y, span) in enumerate(self.door_spans()):
+            self._build_door(worldbody, i, hinge_y, span)
+
+    def build_inside(self, root: ET.Element) -> None:
+        pass
+
+    def _hinge_local(self, i: int) -> np.ndarray:
+        # on the door's inner face: an open door then lies wholly outside the opening's span
+        return np.array([-self.depth / 2 - 0.002, self.door_spans()[i][0]])
+
+    def _build_door(self, worldbody, i, hinge_y, span):
+        td, h = self.door_thickness, self.height
+        s = 1.0 if span > 0 else -1.0
+        wd = abs(span)
+        # the body sits on the hinge line, at the door's inner face; the slab stands 2 mm off the box front
+        door = mjcf.body(worldbody, f"{self.name}_door{i}", pos=(*self.to_world(self._hinge_local(i)), self.top_z + 0.004),
+                         quat=self._quat())
+        mjcf.inertial(door, 0.4, (td / 2, wd / 2, h / 2), pos=(-td / 2, s * wd / 2, h / 2))
+        mjcf.joint(door, f"{self.name}_door{i}_joint", "hinge", (0, 0, s), (0.0, self.max_angle), damping=0.15,
+                   frictionloss=0.01, armature=0.002, **self.door_spring())
+        mjcf.box(door, f"{self.name}_door{i}_slab", (-td / 2, s * wd / 2, (h - 0.006) / 2),
+                 (td / 2, wd / 2 - 0.002, (h - 0.006) / 2), self.door_rgba, friction="1 0.005 0.0001")
+        self.decorate_door(door, i, s, wd)
+
+    def door_spring(self) -> dict:
+        return {}
+
+    def decorate_door(self, door: ET.Element, i: int, s: float, wd: float) -> None:
+        # a bar handle near the free edge (visual only: it must not snag the pushing fingers)
+        mjcf.box(door, f"{self.name}_door{i}_handle", (-self.door_thickness - 0.012, s * (wd - 0.035), self.height / 2),
+                 (0.006, 0.006, 0.05),
+                 STEEL_RGBA, collide=False)
+
+    def bind(self, sim):
+        self._door_adrs = [self._qpos_adr(sim, f"{self.name}_door{i}_joint") for i in range(len(self.door_spans()))]
+        self._door_dofs = [int(sim.model.get_joint_qvel_addr(f"{self.name}_door{i}_joint")) for i in range(self.num_doors)]
+
+    # --- state readers (from the hinge joints) ---
+    @property
+    def num_doors(self) -> int:
+        return len(self.door_spans())
+
+    def door_angle(self, sim, i: int = 0) -> float:
+        """How far door i has swung open (rad, >= 0 up to soft-limit overshoot)."""
+        return float(sim.data.qpos[self._door_adrs[i]])
+
+    def is_open(self, sim, i: int = 0) -> bool:
+        return self.door_angle(sim, i) > self.open_threshold
+
+    def set_door_angle(self, sim, i: int, angle: float) -> None:
+        sim.data.qpos[self._door_adrs[i]] = angle
+        sim.data.qvel[self._door_dofs[i]] = 0.0
+
+    # --- where to act (world) ---
+    def front_point(self, y_local: float, standoff: float) -> np.ndarray:
+        """World xy ``standoff`` in front of the opening, across from box-frame y ``y_local``."""
+        return self.to_world((-self.depth / 2 - standoff, y_local))
+
+    def inside_point(self, x_local: float, y_local: float) -> np.ndarray:
+        return self.to_world((x_local, y_local))
+
+    def hinge_xy(self, i: int = 0) -> np.ndarray:
+        return self.to_world(self._hinge_local(i))
+
+    def push_point(self, i: int, angle: float, radius: float, clearance: float) -> np.ndarray:
+        """World xy of a point ``clearance`` off door i's outer face, ``radius`` from its hinge, with the door at
+        ``angle``: where a finger stands to push the door shut (follow it for falling angles)."""
+        _, span = self.door_spans()[i]
+        s = 1.0 if span > 0 else -1.0
+        a = s * angle
+        along = np.array([-np.sin(a), np.cos(a)]) * s  # hinge -> free edge
+        outer = np.array([-np.cos(a), -np.sin(a)])  # the outer face's normal
+        return self.to_world(self._hinge_local(i) + radius * along + (self.door_thickness + clearance) * outer)
+
+    def contains(self, pos, z_floor: float | None = None) -> bool:
+        x0, x1, y0, y1, z0, z1 = self.cavity()
+        z0 = z0 if z_floor is None else z_floor
+        x, y = self.to_local(pos)
+        return x0 < x < x1 and y0 < y < y1 and z0 - 0.01 < pos[2] < z1
+
+    def state(self, sim):
+        out = {}
+        for i in range(self.num_doors):
+            out[f"{self.name}_door{i}_angle"] = self.door_angle(sim, i)
+            out[f"{self.name}_door{i}_open"] = self.is_open(sim, i)
+        return out
+
+
+@dataclass
+class Microwave(_DoorBox):
+    """A countertop microwave: a box with one door hinged on its -y edge and a control panel beyond the hinge
+    with an "open" push button (a sprung slide joint). The door has a spring that swings it open; a latch
+    (the spring's reference angle, switched in ``update``) holds it shut once it has been pushed closed, and a
+    press of the button releases it: the door pops open. State is read from the hinge and button joints."""
+
+    width: float = 0.40
+    height: float = 0.36
+    panel: float = 0.06  # width of the control panel strip (-y end of the front)
+    rgba: tuple = (0.90, 0.90, 0.88, 1)
+    inner_rgba: tuple = (0.82, 0.83, 0.82, 1)
+    door_rgba: tuple = (0.20, 0.21, 0.22, 1)
+    open_angle: float = 1.57  # where the released door's spring takes it
+    door_stiffness: float = 0.3  # N m / rad: weak enough for the arm to push the door shut against it
+    latch_angle: float = 0.05  # a door pushed closer than this latches
+    button_travel: float = 0.008
+    press_threshold: float = 0.004
+    _button_adr: int = field(default=-1, init=False, repr=False)
+    _swung: bool = field(default=False, init=False, repr=False)
+
+    def door_spans(self):
+        y0 = -self.width / 2 + self.panel
+        return [(y0, self.width / 2 - y0)]
+
+    def cavity(self):
+        x0, x1, _, y1, z0, z1 = super().cavity()
+        return x0, x1, -self.width / 2 + self.panel + self.wall, y1, z0, z1
+
+    def door_spring(self):
+        return dict(stiffness=f"{self.door_stiffness:.5g}", springref=f"{self.open_angle:.5g}")
+
+    def build_inside(self, root):
+        d, h, t = self.depth, self.height, self.wall
+        y_panel = -self.width / 2 + self.panel  # box-frame y of the wall between the cavity and the panel
+        mjcf.box(root, f"{self.name}_panel_wall", (0, y_panel + t / 2, h / 2), (d / 2, t / 2, h / 2 - t), self.inner_rgba)
+        by = (-self.width / 2 + y_panel) / 2
+        mjcf.box(root, f"{self.name}_panel", (-d / 2 + 0.01, by, h / 2), (0.01, self.panel / 2 - 0.001, h / 2 - t), DARK_RGBA)
+        # the button: a square cap on the panel face that slides in (+x); the box is its parent, so MuJoCo
+        # skips their contacts and the cap can sink into the panel
+        btn = mjcf.body(root, f"{self.name}_button", pos=(-d / 2 - 0.006, by, h * 0.35))
+        mjcf.inertial(btn, 0.02, (0.006, 0.015, 0.015))
+        mjcf.joint(btn, f"{self.name}_button_joint", "slide", (1, 0, 0), (0.0, self.button_travel), damping=0.5,
+                   stiffness="300", springref="-0.002")
+        mjcf.geom(btn, f"{self.name}_button_cap", "box", (0, 0, 0), (0.006, 0.016, 0.016), (0.30, 0.75, 0.35, 1))
+        mjcf.box(root, f"{self.name}_display", (-d / 2 - 0.001, by, h * 0.75), (0.001, 0.02, 0.012),
+                 (0.25, 0.55, 0.85, 1), collide=False)
+
+    def decorate_door(self, door, i, s, wd):
+        super().decorate_door(door, i, s, wd)
+        h = self.height
+        mjcf.box(door, f"{self.name}_door{i}_window", (-self.door_thickness - 0.001, s * (wd / 2 - 0.01), h / 2),
+                 (0.001, wd / 2 - 0.05, h / 2 - 0.05), (0.05, 0.06, 0.07, 1), collide=False)
+
+    def bind(self, sim):
+        super().bind(sim)
+        self._button_adr = self._qpos_adr(sim, f"{self.name}_button_joint")
+        self._button_dof = int(sim.model.get_joint_qvel_addr(f"{self.name}_button_joint"))
+
+    def button_depth(self, sim) -> float:
+        return float(sim.data.qpos[self._button_adr])
+
+    def button_pressed(self, sim) -> bool:
+        return self.button_depth(sim) > self.press_threshold
+
+    def set_button_depth(self, sim, depth: float) -> None:
+        sim.data.qpos[self._button_adr] = depth
+        sim.data.qvel[self._button_dof] = 0.0
+
+    def button_pos(self, sim) -> np.ndarray:
+        return np.array(sim.data.get_body_xpos(f"{self.name}_button"))
+
+    def latched(self, sim) -> bool:
+        """The latch holds the door shut (the door spring's reference is the closed angle)."""
+        return float(sim.model._model.qpos_spring[self._door_adrs[0]]) == 0.0
+
+    def _set_latch(self, sim, latched: bool) -> None:
+        sim.model._model.qpos_spring[self._door_adrs[0]] = 0.0 if latched else self.open_angle
+
+    def set_open(self, sim, angle: float | None = None) -> None:
+        """Reset helper: the door at ``angle`` (default: where its spring rests), unlatched."""
+        self.set_door_angle(sim, 0, self.open_angle if angle is None else angle)
+        self._set_latch(sim, False)
+        self._swung = True
+        self.set_button_depth(sim, 0.0)
+
+    def set_closed(self, sim) -> None:
+        self.set_door_angle(sim, 0, 0.0)
+        self._set_latch(sim, True)
+        self._swung = False
+        self.set_button_depth(sim, 0.0)
+
+    def update(self, sim) -> None:
+        """Once per control step: a press releases the latch; a door that swung open and is pushed back latches."""
+        if self.latched(sim):
+            if self.button_pressed(sim):
+                self._set_latch(sim, False)
+                self._swung = False
+            return
+        angle = self.door_angle(sim)
+        if angle > self.open_threshold:
+            self._swung = True
+        if self._swung and angle < self.latch_angle and not self.button_pressed(sim):
+            self._set_latch(sim, True)
+
+    def state(self, sim):
+        return {**super().state(sim), f"{self.name}_button_pressed": self.button_pressed(sim),
+                f"{self.name}_latched": self.latched(sim)}
+
+
+@dataclass
+class Cabinet(_DoorBox):
+    """A cabinet on the counter with one door (hinged on its -y edge) or two (hinged on their outer edges)
+    and a shelf inside. Doors have no spring or latch: they stay where they are left."""
+
+    doors: int = 1
+    shelf_z: float = 0.10  # shelf top above the cabinet's base
+    height: float = 0.42
+
+    def door_spans(self):
+        w = self.width
+        if self.doors == 1:
+            return [(-w / 2, w)]
+        if self.doors == 2:
+            return [(-w / 2, w / 2), (w / 2, -w / 2)]
+        raise ValueError(f"a Cabinet has 1 or 2 doors, got {self.doors}")
+
+    @property
+    def shelf_top(self) -> float:
+        return self.top_z + self.shelf_z
+
+    def build_inside(self, root):
+        d, w, t = self.depth, self.width, self.wall
+        mjcf.box(root, f"{self.name}_shelf", (t / 2, 0, self.shelf_z - t / 2), (d / 2 - t / 2, w / 2 - t, t / 2),
+                 self.inner_rgba, friction="1 0.005 0.0001")
+
+    def on_shelf(self, pos) -> bool:
+        """Inside, above the shelf."""
+        return self.contains(pos, z_floor=self.shelf_top)

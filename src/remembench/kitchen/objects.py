@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from robosuite.models.objects import BoxObject, CapsuleObject, CylinderObject
+from robosuite.models.objects import BoxObject, CapsuleObject, CompositeObject, CylinderObject
 
 # name -> (shape, half size, rgba). Fruit are boxes/capsules with rounded looks rather than spheres:
 # spheres roll away when nudged (see ROBOSUITE-NOTES).
@@ -32,6 +32,17 @@ BOTTLES = {  # "bottle": a cylinder lying on its side (axis along x), so it fits
     "vinegar": ("bottle", (0.021, 0.045), (0.55, 0.15, 0.20, 1)),
     "soy sauce": ("bottle", (0.021, 0.045), (0.20, 0.12, 0.08, 1)),
 }
+# tableware: (radius, half height); a solid body with a darker (bowl) or lighter (plate) inner disc on top,
+# which is what the cameras see from above. Bowls fit between the open fingers (6 cm across).
+BOWLS = {
+    "white bowl": ("bowl", (0.030, 0.022), (0.93, 0.93, 0.90, 1)),
+    "blue bowl": ("bowl", (0.029, 0.024), (0.30, 0.45, 0.78, 1)),
+    "wooden bowl": ("bowl", (0.031, 0.020), (0.60, 0.42, 0.25, 1)),
+}
+PLATES = {
+    "white plate": ("plate", (0.045, 0.006), (0.95, 0.95, 0.93, 1)),
+    "green plate": ("plate", (0.045, 0.006), (0.45, 0.70, 0.50, 1)),
+}
 
 
 @dataclass(frozen=True)
@@ -46,7 +57,7 @@ class ObjectKind:
             return self.half_size[2]
         if self.shape in ("capsule", "bottle"):  # lying on their side after lying_quat
             return self.half_size[0]
-        return self.half_size[1]
+        return self.half_size[1]  # cylinder, bowl, plate
 
 
 def kind(table: dict, name: str) -> ObjectKind:
@@ -65,6 +76,8 @@ def make_object(name: str, k: ObjectKind, density: float = 600.0):
         return CapsuleObject(size=list(k.half_size), **common)
     if k.shape in ("cylinder", "bottle"):
         return CylinderObject(size=list(k.half_size), **common)
+    if k.shape in ("bowl", "plate"):
+        return _tableware(name, k, density)
     raise ValueError(f"unknown shape {k.shape!r}")
 
 
@@ -75,3 +88,16 @@ def lying_quat(shape: str) -> np.ndarray:
     if shape == "bottle":
         return np.array([np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0])  # 90 deg about y: axis along x
     return np.array([1.0, 0, 0, 0])
+
+
+def _tableware(name: str, k: ObjectKind, density: float):
+    """A bowl or plate: one colliding cylinder, with a visual disc on top (the bowl's shaded inside, a plate's well)."""
+    r, hh = k.half_size
+    shade = 0.55 if k.shape == "bowl" else 1.06
+    inner = tuple(min(1.0, c * shade) for c in k.rgba[:3]) + (1.0,)
+    return CompositeObject(
+        name=name, total_size=[r, r, hh], geom_types=["cylinder", "cylinder"],
+        geom_sizes=[[r, hh], [r * (0.78 if k.shape == "bowl" else 0.7), 0.0008]],
+        geom_locations=[[0, 0, 0], [0, 0, hh]], geom_names=["body", "inner"],
+        geom_rgbas=[list(k.rgba), list(inner)], geom_frictions=[[1.5, 0.01, 0.001], [1.5, 0.01, 0.001]],
+        density=density, solref=(0.01, 1.0), locations_relative_to_center=True, obj_types=["all", "visual"])
