@@ -32,6 +32,25 @@ def test_quickstart_smoke_end_to_end(tmp_path):
     assert again["timings_s"]["eval_prism_s"] == 0.0
 
 
+def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
+    """prism experiment scaling at toy size: every n is trained (two at a time), evaluated and plotted."""
+    from prism.cli import main
+
+    out = tmp_path / "scaling"
+    toy = ["train.max_steps=3", "train.batch_size=2", "train.warmup_steps=1", "train.checkpoint_every=3",
+           "model.d_model=32", "model.head_hidden=32", "data.memory_steps=8"]
+    assert main(["experiment", "scaling", "--task", "CookMeat", "--n", "1", "4", "--episodes", "2", "--trials", "1",
+                 "--encoder", "patch4", "--out", str(out), *toy]) == 0
+    data = json.loads((out / "results.json").read_text())
+    assert [c["n"] for c in data["cells"]] == [1, 4]
+    for c in data["cells"]:
+        assert c["trials"] == 1 and c["reached_decision"] is not None
+        cfg = json.loads((tmp_path / "scaling" / "runs" / f"CookMeat-lite-prism-n{c['n']}-seed0" / "policy" /
+                          "config.json").read_text())
+        assert cfg["config"]["memory_steps"] == c["n"]  # each cell really trained its own memory budget
+    assert (out / "scaling.png").stat().st_size > 0
+
+
 def test_category_table_pools_tasks_and_averages_categories():
     cells = [
         {"policy": "prism", "task": "CookMeat", "successes": 8, "trials": 10},

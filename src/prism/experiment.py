@@ -19,10 +19,12 @@ from pathlib import Path
 from .evaluation.report import write_json
 
 
-def _cell_row(r, seed: int, extra: dict | None = None) -> dict:
-    return {"policy": r.policy, "task": r.task, "seed": seed, "success": r.result["success"],
-            "successes": r.result["successes"], "trials": r.result["trials"], "checkpoint": str(r.policy_dir),
-            "seconds_train": r.seconds_train, "seconds_eval": r.seconds_eval, **(extra or {})}
+def _cell_row(policy: str, task: str, policy_dir, result: dict, seed: int, seconds_train: float,
+              seconds_eval: float, extra: dict | None = None) -> dict:
+    return {"policy": policy, "task": task, "seed": seed, "success": result["success"],
+            "successes": result["successes"], "trials": result["trials"],
+            "reached_decision": result.get("reached_decision"), "checkpoint": str(policy_dir),
+            "seconds_train": seconds_train, "seconds_eval": seconds_eval, **(extra or {})}
 
 
 def category_rows(cells: list[dict]) -> dict[str, dict[str, dict]]:
@@ -54,21 +56,23 @@ def category_markdown(table: dict[str, dict[str, dict]]) -> str:
 
 def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path, *, episodes: int, trials: int,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
-             recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch16") -> dict:
-    from .pipeline import prepare_data, train_and_evaluate
+             recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch16",
+             train_processes: int = 2) -> dict:
+    from .pipeline import evaluate_policy, prepare_data, run_config_for, train_in_parallel
 
     cells = []
     for task in tasks:
         dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id)
-        for policy in policies:
-            for seed in seeds:
-                name = f"{task}-{variant}-{policy}-seed{seed}"
-                r = train_and_evaluate(policy, task, variant, dataset, out / "runs", name, recipe=recipe,
-                                       overrides=list(overrides), encoder_id=encoder_id, seed=seed, trials=trials,
-                                       eval_seeds=eval_seeds, num_envs=num_envs, videos=1)
-                cells.append(_cell_row(r, seed))
-                print(f"{name}: success {r.result['success']:.2f} ({r.result['successes']}/{r.result['trials']})")
-                write_json(out / "results.json", {"cells": cells})
+        runs = [(policy, seed, f"{task}-{variant}-{policy}-seed{seed}") for policy in policies for seed in seeds]
+        trained = train_in_parallel([run_config_for(policy, dataset, out / "runs", name, recipe=recipe,
+                                                    overrides=list(overrides), encoder_id=encoder_id, seed=seed)
+                                     for policy, seed, name in runs], processes=train_processes)
+        for (policy, seed, name), (policy_dir, seconds_train) in zip(runs, trained):
+            result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir, out / "runs" / name / "eval",
+                                                   trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=1)
+            cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval))
+            print(f"{name}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
+            write_json(out / "results.json", {"cells": cells})
     table = category_rows(cells)
     md = category_markdown(table)
     (out / "table.md").write_text(md)
@@ -83,21 +87,21 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
 def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism", seeds: list[int] = (0,),
                 episodes: int, trials: int, eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2,
                 num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
-                encoder_id: str = "patch16") -> dict:
-    from .pipeline import prepare_data, train_and_evaluate
+                encoder_id: str = "patch16", train_processes: int = 2) -> dict:
+    from .pipeline import evaluate_policy, prepare_data, run_config_for, train_in_parallel
 
     dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id)
+    runs = [(n, seed, f"{task}-{variant}-{policy}-n{n}-seed{seed}") for n in memory for seed in seeds]
+    trained = train_in_parallel([run_config_for(policy, dataset, out / "runs", name, recipe=recipe, seed=seed,
+                                                overrides=[*overrides, f"model.memory_steps={n}"], encoder_id=encoder_id)
+                                 for n, seed, name in runs], processes=train_processes)
     cells = []
-    for n in memory:
-        for seed in seeds:
-            name = f"{task}-{variant}-{policy}-n{n}-seed{seed}"
-            over = [*overrides, f"model.memory_steps={n}"]
-            r = train_and_evaluate(policy, task, variant, dataset,
-                                   out / "runs", name, recipe=recipe, overrides=over, encoder_id=encoder_id,
-                                   seed=seed, trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=0)
-            cells.append(_cell_row(r, seed, {"n": n}))
-            print(f"n={n} seed={seed}: success {r.result['success']:.2f}")
-            write_json(out / "results.json", {"cells": cells})
+    for (n, seed, name), (policy_dir, seconds_train) in zip(runs, trained):
+        result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir, out / "runs" / name / "eval",
+                                               trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=0)
+        cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval, {"n": n}))
+        print(f"n={n} seed={seed}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
+        write_json(out / "results.json", {"cells": cells})
     data = {"task": task, "variant": variant, "policy": policy, "cells": cells, "memory_steps": memory,
             "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials}
     write_json(out / "results.json", data)
@@ -140,6 +144,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_argument("--variant", default="lite", choices=["lite", "full"])
     common.add_argument("--workers", type=int, default=2)
     common.add_argument("--num-envs", type=int, default=2)
+    common.add_argument("--train-processes", type=int, default=2,
+                        help="runs trained at once, one process and one torch thread each (1: in turn)")
     common.add_argument("--recipe", default="quickstart.yaml", help="training config (file or name in configs/)")
     common.add_argument("--encoder", default="patch16", help="frozen encoder id for the feature cache")
     common.add_argument("--out", type=Path, required=True)
@@ -156,7 +162,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     common = dict(episodes=args.episodes, trials=args.trials, eval_seeds=tuple(args.eval_seeds), variant=args.variant,
                   workers=args.workers, num_envs=args.num_envs, recipe=args.recipe, overrides=args.overrides,
-                  encoder_id=args.encoder)
+                  encoder_id=args.encoder, train_processes=args.train_processes)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.experiment == "grid":
         run_grid(args.tasks, args.policies, args.seeds, args.out, **common)

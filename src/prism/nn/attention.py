@@ -50,12 +50,15 @@ class attention_impl:
 
 
 def _math_attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None, is_causal: bool, scale: float) -> Tensor:
-    scores = (q @ k.transpose(-2, -1)) * scale
+    scores = (q * scale) @ k.transpose(-2, -1)  # the one (B, H, Lq, Lk) tensor, masked in place
     if is_causal:
         lq, lk = scores.shape[-2:]
         mask = torch.ones(lq, lk, dtype=torch.bool, device=q.device).tril(lk - lq)
     if mask is not None:
-        scores = scores.masked_fill(~mask, float("-inf")) if mask.dtype == torch.bool else scores + mask
+        if mask.dtype == torch.bool:
+            scores.masked_fill_(~mask, float("-inf"))
+        else:
+            scores += mask
     return scores.softmax(-1) @ v
 
 
