@@ -1,6 +1,6 @@
 # The quickstart's recipe: a small PRISM on cached frozen features that trains in minutes on a
 # CPU (d=128, 3 layers = 1 local + 1 global + 1 fusion; windows of 64 memory steps at 5 Hz,
-# i.e. 12.8 s of history, enough to span a lite episode; batch 8; 1200 steps).
+# i.e. 12.8 s of history, enough to span a lite episode; batch 8; 2000 steps).
 #   prism train configs/quickstart.yaml data.path=data/quickstart/CookMeat-lite.hdf5
 # The memoryless comparison is the same file with model.policy=prism-nomem name=quickstart_nomem.
 name: quickstart
@@ -21,7 +21,7 @@ data:
   in_memory: true
   windows: cover        # whole-demo windows (one per stride phase): late steps weigh as much as early ones
 train:
-  max_steps: 1200
+  max_steps: 2000
   batch_size: 8
   lr: 5.0e-4
   weight_decay: 0.01

@@ -13,11 +13,26 @@ CARRY_Z = TOP_Z + 0.13  # above the counter and the saucer rims (ROBOSUITE-NOTES
 
 
 class _WashExpert(Expert):
-    def wash(self):
-        """Put the fruit in the running water, wait until it is washed, pick it up again."""
+    def wash(self, regrasp: bool):
+        """Wash the fruit under the running water, then lift it out.
+
+        regrasp=False: hold it in the water all along. regrasp=True: set it down in the basin and
+        grasp it again once washed; the fresh grasp erases what the first one's posture tells about
+        where the fruit was picked up (held all along, a probe on WashAndReturnToOriginalSpot's
+        decision frames found its start spot: 0.75 accuracy against a 0.44 threshold). Where the
+        grasp tells nothing (two saucers, symmetric), holding is kept: the re-grasp from the basin
+        floor was where most closed-loop policy episodes broke."""
         env, sk = self.env, self.skills
         sink = env.sink
         half_h = env.object_kinds[env.fruit].half_height
+        if not regrasp:
+            under_tap = np.array([sink.center[0] - 0.03, sink.center[1], sink.bottom_z + half_h + 0.03])
+            yield from sk.move([under_tap[0], under_tap[1], CARRY_Z], tol=0.015)
+            yield from sk.move(under_tap, tol=0.01, max_speed=0.5)
+            while env.washed_steps < WASH_STEPS:
+                yield sk.hold(under_tap)
+            yield from sk.move([under_tap[0], under_tap[1], CARRY_Z], tol=0.015)
+            return
         drop = np.array([sink.center[0] - 0.03, sink.center[1], sink.bottom_z + half_h])
         yield from sk.move([drop[0], drop[1], CARRY_Z], tol=0.015)
         yield from sk.move(drop + [0, 0, 0.015], tol=0.008, max_speed=0.5)
@@ -44,7 +59,7 @@ class WashAndReturnToContainerExpert(_WashExpert):
         env, sk = self.env, self.skills
         self.remember(env.on_saucer())  # cue: the fruit sits on one of the saucers
         yield from sk.pick(self.obj_pos(env.fruit), CARRY_Z)
-        yield from self.wash()
+        yield from self.wash(regrasp=False)
         yield from sk.move([env.sink.center[0] - 0.03, env.sink.center[1], CARRY_Z], tol=0.02)
         while not env.decision_step():  # wait for the washed flag (fruit lifted out already)
             yield sk.hold()
@@ -64,7 +79,7 @@ class WashAndReturnToOriginalSpotExpert(_WashExpert):
         env, sk = self.env, self.skills
         self.remember(self.obj_pos(env.fruit)[:2].copy())
         yield from sk.pick(self.obj_pos(env.fruit), CARRY_Z)
-        yield from self.wash()
+        yield from self.wash(regrasp=True)
         yield from sk.move([env.sink.center[0] - 0.03, env.sink.center[1], CARRY_Z], tol=0.02)
         while not env.decision_step():
             yield sk.hold()
