@@ -12,6 +12,7 @@ from remembench.tasks.object_set import CLOSED, HOME
 CARRY_Z = TOP_Z + 0.17
 IN_FRONT = 0.09  # the hand lines up this far in front of the container before going in
 INSIDE_LIFT = 0.03  # carry height inside, above the put-down height (the wrist stays under the roof)
+DECISION_PAUSE = 8  # a still look from home before acting on the memory
 PUSH_RADIUS = 0.15  # where on the door the fingers push, from the hinge
 PUSH_CLEAR = 0.03  # finger centre to door face while pushing
 PUSH_BELOW_TOP = 0.025  # fingertips this far below the door's top edge: the hand itself passes over the door
@@ -43,7 +44,11 @@ class _ObjectSetExpert(Expert):
             yield from self.put_inside(env.moved())
             self.memory -= 1  # one fewer at the source (counted, not seen: the source is out of view)
             yield from sk.move(HOME, tol=0.006)
-            for _ in range(8):
+            for _ in range(40):  # come to rest at home: the decision
+                if env.decision_step():
+                    break
+                yield sk.hold(HOME)
+            for _ in range(DECISION_PAUSE):
                 yield sk.hold(HOME)
             self.memory = self.recall()
         yield from self.close_door()

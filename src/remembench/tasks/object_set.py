@@ -19,6 +19,7 @@ from remembench.tasks.base import EpisodeSpec, KitchenTaskEnv
 from remembench.tasks.layout import COUNTER_X, COUNTER_Y, TOP_Z
 
 HOME = np.array([0.50, 0.0, TOP_Z + 0.17])
+HOME_TOL, STILL_MOTION, SETTLE_STEPS = 0.01, 0.0015, 6  # at rest at home: within 1 cm, < 1.5 mm per step, 0.3 s
 SOURCE_XY = (0.45, 0.47)
 PLATE_COLORS = {"white": (0.95, 0.95, 0.93, 1), "blue": (0.35, 0.50, 0.80, 1), "cream": (0.93, 0.87, 0.70, 1)}
 CLOSED = 0.05  # a door swung open less than this (rad) counts as shut
@@ -105,8 +106,12 @@ class ObjectSetTaskEnv(KitchenTaskEnv):
         return self.door_angle() < CLOSED
 
     def task_step(self):
+        p = np.array(self.sim.data.get_site_xpos("gripper0_right_grip_site"))
+        # decisions wait until the hand has come to rest at home (its approach no longer shows where it came from)
+        still = self._last_eef is not None and np.linalg.norm(p - self._last_eef) < STILL_MOTION
+        self.home_still = self.home_still + 1 if still and np.linalg.norm(p - HOME) < HOME_TOL else 0
+        self._last_eef = p
         # reaching down to a source with none of the items left is a wrong guess of the count: it fails the episode
-        p = self.sim.data.get_site_xpos("gripper0_right_grip_site")
         if self.near_source(p) and p[2] < TOP_Z + 0.06 and self.remaining() == 0:
             self.overreached = True
 
@@ -127,7 +132,8 @@ class ObjectSetTaskEnv(KitchenTaskEnv):
 
     def decision_step(self):
         # back home after a trip, door still open: neither the source nor the container's inside is in view
-        return self.moved() >= 1 and self.at_home() and self.door_angle() > DECISION_OPEN and not self.holding_any()
+        return (self.moved() >= 1 and self.home_still >= SETTLE_STEPS and self.door_angle() > DECISION_OPEN
+                and not self.holding_any())
 
     def holding_any(self) -> bool:
         return any(self.gripper_holding(n) for n in self.items())
@@ -151,6 +157,7 @@ class ObjectSetTaskEnv(KitchenTaskEnv):
 
     def _open_container(self):
         self.overreached = False
+        self.home_still, self._last_eef = 0, None
         if isinstance(self.container, Microwave):
             self.container.set_open(self.sim)
         else:
@@ -197,17 +204,26 @@ class MicrowaveBreadsticks(ObjectSetTaskEnv):
         bread = str(rng.choice(list(BREAD)))
         plate = str(rng.choice(list(PLATE_COLORS)))
         instruction = "Put all the breadsticks from the plate into the microwave, then close the microwave."
+        # Where the plate sits varies, and the breadstick taken first lies left or right of the plate's centre at
+        # random, in the same two places whatever the count: the first trip (and the faint trace it leaves in the
+        # robot's state, e.g. the parked base's creep) is then alike for every count.
         return EpisodeSpec(instruction, dict(count=count, bread=bread, plate=plate,
+                                             plate_xy=(np.array(SOURCE_XY) + rng.uniform(-0.015, 0.015, 2)).tolist(),
+                                             side=int(rng.choice([-1, 1])), row_dx=float(rng.uniform(-0.012, 0.012)),
                                              offsets=rng.uniform(-0.004, 0.004, max(counts)).tolist(),
                                              yaws=rng.uniform(-0.15, 0.15, max(counts)).tolist()),
                            memory_value=count, memory_class=ci)
 
     def apply_episode(self, spec):
         self._open_container()
-        n = spec.params["count"]
+        first = 0.035 * (max(self.COUNTS[self.variant]) - 1)  # the row of the largest count, centred on the plate
+        px, py = spec.params["plate_xy"]
+        self.plate.pos = (px, py, TOP_Z)
+        self.set_body_pos("plate", self.plate.pos)
         for i, name in enumerate(self.items()):  # 7 cm apart: open fingers around one clear the next
-            dy = (i - (n - 1) / 2) * 0.07 + spec.params["offsets"][i]
-            self.place_object(name, (SOURCE_XY[0], SOURCE_XY[1] + dy), TOP_Z + 0.006, yaw=spec.params["yaws"][i] * 0.2)
+            dy = spec.params["side"] * (first - 0.07 * i) + spec.params["offsets"][i]
+            self.place_object(name, (px + spec.params["row_dx"], py + dy), TOP_Z + 0.006,
+                              yaw=spec.params["yaws"][i] * 0.2)
         gids = [self.sim.model.geom_name2id("plate_base")] + [self.sim.model.geom_name2id(f"plate_rim{k}")
                                                              for k in range(12)]
         self.sim.model.geom_rgba[gids] = PLATE_COLORS[spec.params["plate"]]
