@@ -28,7 +28,7 @@ train:
   warmup_steps: 50
   grad_clip: 1.0
   augment:
-    proprio_noise_std: 0.01  # also blurs per-demo details (e.g. the grasp's exact yaw) a policy could memorise
+    proprio_noise_std: 0.01
   device: cpu
   threads: 1
   log_every: 20
