@@ -197,3 +197,124 @@ def test_drawer_state_follows_its_slide_joint():
         assert e.fixture_states()["drawer1_open"] == is_open
         assert abs(e.drawers.opening(e.sim, 1) - opening) < 1e-12
 
+
+
+def _hold_steps(env, n):
+    for _ in range(n):
+        env.step(np.zeros(11, np.float32))
+
+
+def test_microwave_door_and_button_follow_their_joints():
+    env = cached_env("MicrowaveBreadsticks")
+    _, info = env.reset(seed=0)
+    e = env.unwrapped.sim_env
+    mw = e.container
+    assert info["privileged"]["fixtures"]["microwave_door0_open"]  # the task starts with the door open
+    adr = e.sim.model.get_joint_qpos_addr("microwave_door0_joint")
+    for angle, is_open in ((0.0, False), (0.2, False), (0.8, True), (mw.open_angle, True)):
+        mw.set_door_angle(e.sim, 0, angle)
+        e.sim.forward()
+        assert abs(e.sim.data.qpos[adr] - angle) < 1e-12 and abs(mw.door_angle(e.sim) - angle) < 1e-12
+        assert mw.is_open(e.sim) == is_open == e.fixture_states()["microwave_door0_open"]
+    badr = e.sim.model.get_joint_qpos_addr("microwave_button_joint")
+    for depth, pressed in ((0.0, False), (0.002, False), (0.006, True)):
+        mw.set_button_depth(e.sim, depth)
+        assert abs(e.sim.data.qpos[badr] - depth) < 1e-12
+        assert mw.button_pressed(e.sim) == pressed == e.fixture_states()["microwave_button_pressed"]
+    mw.set_button_depth(e.sim, 0.0)
+
+
+def test_microwave_button_press_pops_the_latched_door_open():
+    env = cached_env("MicrowaveBreadsticks")
+    env.reset(seed=0)
+    e = env.unwrapped.sim_env
+    mw = e.container
+    mw.set_closed(e.sim)
+    e.sim.forward()
+    _hold_steps(env, 10)  # latched: the door spring holds it shut
+    assert mw.latched(e.sim) and not mw.is_open(e.sim) and mw.door_angle(e.sim) < 0.01
+    # a finger holds the button in (a force on its slide joint) for a few steps, then lets go
+    dof = e.sim.model.get_joint_qvel_addr("microwave_button_joint")
+    e.sim.data.qfrc_applied[dof] = 5.0
+    _hold_steps(env, 3)
+    assert mw.button_pressed(e.sim) and not mw.latched(e.sim)
+    e.sim.data.qfrc_applied[dof] = 0.0
+    _hold_steps(env, 30)
+    assert not mw.button_pressed(e.sim)  # the button springs back
+    assert mw.is_open(e.sim) and abs(mw.door_angle(e.sim) - mw.open_angle) < 0.3  # the door swung open
+
+
+def test_microwave_latches_a_door_pushed_shut():
+    env = cached_env("MicrowaveBreadsticks")
+    env.reset(seed=0)
+    e = env.unwrapped.sim_env
+    mw = e.container
+    mw.set_open(e.sim, angle=0.1)  # released but not yet swung open: the spring takes it open
+    _hold_steps(env, 30)
+    assert mw.is_open(e.sim) and not mw.latched(e.sim)
+    mw.set_door_angle(e.sim, 0, 0.02)  # pushed nearly shut by the robot
+    _hold_steps(env, 20)
+    assert mw.latched(e.sim) and mw.door_angle(e.sim) < 0.01
+
+
+def test_cabinet_door_state_follows_its_hinge():
+    env = cached_env("RelocateBowls")
+    _, info = env.reset(seed=0)
+    e = env.unwrapped.sim_env
+    cab = e.container
+    assert info["privileged"]["fixtures"]["cabinet_door0_open"]
+    adr = e.sim.model.get_joint_qpos_addr("cabinet_door0_joint")
+    for angle, is_open in ((0.0, False), (0.1, False), (1.0, True)):
+        cab.set_door_angle(e.sim, 0, angle)
+        e.sim.forward()
+        assert abs(e.sim.data.qpos[adr] - angle) < 1e-12
+        assert cab.is_open(e.sim) == is_open == e.fixture_states()["cabinet_door0_open"]
+    _hold_steps(env, 10)  # no spring, no latch: the door stays where it was left
+    assert abs(cab.door_angle(e.sim) - 1.0) < 0.02
+
+
+def _bare_sim(*fixtures):
+    """A MuJoCo model holding only these fixtures (no robot): cheap checks of their geometry and joints."""
+    import xml.etree.ElementTree as ET
+
+    import mujoco
+    from robosuite.utils.binding_utils import MjSim
+
+    root = ET.Element("mujoco")
+    ET.SubElement(root, "option", timestep="0.005")
+    worldbody = ET.SubElement(root, "worldbody")
+    for fx in fixtures:
+        fx.build(worldbody)
+    sim = MjSim(mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode")))
+    for fx in fixtures:
+        fx.bind(sim)
+    sim.forward()
+    return sim
+
+
+@pytest.mark.parametrize("yaw", [0.0, -0.45])
+def test_two_door_cabinet_opens_outward_and_holds_a_shelf(yaw):
+    from remembench.kitchen.fixtures import Cabinet
+
+    cab = Cabinet("cab", (0.7, 0.0), width=0.40, depth=0.30, height=0.40, shelf_z=0.1, yaw=yaw, doors=2)
+    sim = _bare_sim(cab)
+    assert cab.num_doors == 2 and sim.data.ncon == 0  # closed doors do not touch the box
+    for i in range(2):
+        assert abs(cab.door_angle(sim, i)) < 1e-12 and not cab.is_open(sim, i)
+    for i in range(2):
+        cab.set_door_angle(sim, i, np.pi / 2)
+    sim.forward()
+    assert all(cab.is_open(sim, i) for i in range(2)) and sim.data.ncon == 0  # open doors clear the box
+    front = -cab.depth / 2
+    for i in range(2):
+        # the slab of an open door stands in front of the box, beside (not across) the opening
+        x, y = cab.to_local(sim.data.get_geom_xpos(f"cab_door{i}_slab"))
+        assert x < front - 0.1 and abs(y) > cab.width / 2 - 0.01
+        # the push point is just off the outer face, on the side away from the opening
+        p = cab.to_local([*cab.push_point(i, np.pi / 2, 0.15, 0.03), 0])
+        assert abs(abs(p[1]) - (cab.width / 2 + cab.door_thickness + 0.03)) < 1e-9
+    shelf = sim.data.get_geom_xpos("cab_shelf")
+    above = np.array([*cab.to_world((0.0, 0.05)), cab.shelf_top + 0.02])
+    assert cab.on_shelf(above) and not cab.on_shelf(above - [0, 0, 0.05]) and cab.contains(above - [0, 0, 0.05])
+    assert abs(shelf[2] + cab.wall / 2 - cab.shelf_top) < 1e-9
+    assert not cab.contains(np.array([*cab.to_world((front - 0.05, 0.0)), cab.shelf_top + 0.02]))

@@ -62,7 +62,9 @@ class _ObjectSetExpert(Expert):
         z_put = env.floor_z + self.held_half_height() + 0.004
         z_in = z_put + INSIDE_LIFT
         front = box.front_point(y_local, IN_FRONT)
-        # turn the hand square to the container (it is 21 cm wide across the fingers) while carrying
+        # out of the far corner of the source first (the arm is stretched there), then turn the hand square to the
+        # container (it is 21 cm wide across the fingers) while carrying
+        yield from sk.move([0.52, 0.25, CARRY_Z - 0.04], tol=0.04, max_speed=0.8)
         upright = sk.target_rot.copy()
         c, s = np.cos(box.yaw), np.sin(box.yaw)
         sk.target_rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ upright

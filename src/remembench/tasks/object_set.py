@@ -236,13 +236,15 @@ class RelocateBowls(ObjectSetTaskEnv):
     then push the cabinet door shut."""
 
     TASK = "RelocateBowls"
-    HORIZONS = {"lite": 800, "full": 1300}
+    HORIZONS = {"lite": 900, "full": 1400}
     DESCRIPTION = "Move every bowl (not the plates) into the cabinet, then close the cabinet door."
     ITEM_PREFIX = "bowl"
     NUM_PLATES = 2
-    # the corner's slots, front row first; bowls and plates are dealt to them at random
-    SLOTS = {"lite": ((0.45, 0.42), (0.45, 0.52), (0.585, 0.42), (0.585, 0.52)),
-             "full": ((0.45, 0.40), (0.45, 0.50), (0.585, 0.40), (0.585, 0.50), (0.45, 0.60), (0.585, 0.60))}
+    # the corner's slots, front row first; bowls and plates are dealt to them at random. The inner column is just
+    # outside the agent view's field (19 degrees off its axis) at the height of a bowl's rim, even after jitter:
+    # a bowl or plate seen at the edge of the picture at home would tell how many are left.
+    SLOTS = {"lite": ((0.42, 0.50), (0.42, 0.595), (0.53, 0.50), (0.53, 0.595)),
+             "full": ((0.42, 0.50), (0.42, 0.595), (0.53, 0.50), (0.53, 0.595), (0.33, 0.50), (0.33, 0.595))}
 
     def __init__(self, variant: str = "lite", horizon: int | None = None):
         xs, ys = zip(*self.SLOTS[variant]) if variant in self.SLOTS else ((0.5,), (0.47,))
