@@ -349,10 +349,11 @@ def test_unknown_policy_and_override_are_named():
         prism.make_policy("prism", not_a_field=3)
 
 
-def test_checkpointed_local_stage_gives_the_same_loss_and_gradients():
+@pytest.mark.parametrize("chunk", [64, 3])  # one chunk; several, with a ragged last one
+def test_checkpointed_local_stage_gives_the_same_loss_and_gradients(chunk):
     torch.manual_seed(0)
     a = small("prism").train()
-    b = small("prism", checkpoint_local=True).train()
+    b = small("prism", checkpoint_local=True, checkpoint_steps=chunk).train()
     b.load_state_dict(a.state_dict())
     batch = random_batch(a.config, steps=4)
     la, _ = a(batch)

@@ -52,6 +52,9 @@ class PrismConfig(PolicyConfig):
     checkpoint_local  recompute the per-step (local, resampler, fusion) stages in the backward
                       pass instead of storing their inner activations (only each stage's output
                       is kept), at the price of one extra forward of those stages
+    checkpoint_steps  with checkpoint_local, steps recomputed at once: the stages are independent
+                      across steps, so the backward holds the inner activations of this many steps
+                      only (a few MiB) instead of every step of the window
     """
 
     backbone: str = "prism"
@@ -63,6 +66,7 @@ class PrismConfig(PolicyConfig):
     window_steps: int = 8
     resampler_ffn: float = 0.0
     checkpoint_local: bool = False
+    checkpoint_steps: int = 64
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -73,6 +77,8 @@ class PrismConfig(PolicyConfig):
                 raise ConfigError(f"compression must be >= 1, got {self.compression}")
             kept = max(1, round(self.tokens_per_step / self.compression))
             self.summary_tokens = max(1, kept - int(self.keep_action_token))
+        if not isinstance(self.checkpoint_steps, int) or self.checkpoint_steps < 1:
+            raise ConfigError(f"checkpoint_steps must be an integer >= 1, got {self.checkpoint_steps!r}")
         for name in ("local_layers", "fusion_layers"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
@@ -150,10 +156,14 @@ class PrismPolicy(Policy):
             return self.temporal(tokens, prefix, timestep, step_pad)[:, :, -1]
         flat = tokens.reshape(b * t, k, d)
         if self.config.checkpoint_local and torch.is_grad_enabled():
-            # keep only each stage's outputs; the blocks' inner activations are recomputed
-            local, comp = checkpoint(self._compress, flat, use_reentrant=False)
-            glob = self.temporal(comp.reshape(b, t, -1, d), prefix, timestep, step_pad)
-            out = checkpoint(self._fuse, local, glob.reshape(b * t, -1, d), use_reentrant=False)
+            # keep only each stage's outputs; the blocks' inner activations are recomputed in
+            # the backward, checkpoint_steps steps at a time (the per-step stages do not mix steps)
+            k_steps = self.config.checkpoint_steps
+            parts = [checkpoint(self._compress, x, use_reentrant=False) for x in flat.split(k_steps)]
+            comp = torch.cat([p[1] for p in parts])
+            glob = self.temporal(comp.reshape(b, t, -1, d), prefix, timestep, step_pad).reshape(b * t, -1, d)
+            out = torch.cat([checkpoint(self._fuse, p[0], g, use_reentrant=False)
+                             for p, g in zip(parts, glob.split(k_steps))])
             return out.reshape(b, t, d)
         local, comp = self._compress(flat)
         glob = self.temporal(comp.reshape(b, t, -1, d), prefix, timestep, step_pad)
