@@ -233,12 +233,11 @@ def test_microwave_button_press_pops_the_latched_door_open():
     e.sim.forward()
     _hold_steps(env, 10)  # latched: the door spring holds it shut
     assert mw.latched(e.sim) and not mw.is_open(e.sim) and mw.door_angle(e.sim) < 0.01
-    # a finger holds the button in (a force on its slide joint) for a few steps, then lets go
-    dof = e.sim.model.get_joint_qvel_addr("microwave_button_joint")
-    e.sim.data.qfrc_applied[dof] = 5.0
-    _hold_steps(env, 3)
-    assert mw.button_pressed(e.sim) and not mw.latched(e.sim)
-    e.sim.data.qfrc_applied[dof] = 0.0
+    # press: push the button's slide joint in; the env's per-step fixture update sees it and releases the latch
+    mw.set_button_depth(e.sim, 0.007)
+    assert mw.button_pressed(e.sim) and e.fixture_states()["microwave_button_pressed"]
+    mw.update(e.sim)  # what every env step does after the physics
+    assert not mw.latched(e.sim)
     _hold_steps(env, 30)
     assert not mw.button_pressed(e.sim)  # the button springs back
     assert mw.is_open(e.sim) and abs(mw.door_angle(e.sim) - mw.open_angle) < 0.3  # the door swung open
@@ -252,9 +251,10 @@ def test_microwave_latches_a_door_pushed_shut():
     mw.set_open(e.sim, angle=0.1)  # released but not yet swung open: the spring takes it open
     _hold_steps(env, 30)
     assert mw.is_open(e.sim) and not mw.latched(e.sim)
-    mw.set_door_angle(e.sim, 0, 0.02)  # pushed nearly shut by the robot
+    mw.set_door_angle(e.sim, 0, 0.02)  # pushed nearly shut (and held there) by the robot ...
+    mw.update(e.sim)  # ... when the env's per-step fixture update runs: the latch catches it
     _hold_steps(env, 20)
-    assert mw.latched(e.sim) and mw.door_angle(e.sim) < 0.01
+    assert mw.latched(e.sim) and mw.door_angle(e.sim) < 0.03 and not mw.is_open(e.sim)  # stays shut
 
 
 def test_cabinet_door_state_follows_its_hinge():

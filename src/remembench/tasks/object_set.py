@@ -243,8 +243,8 @@ class RelocateBowls(ObjectSetTaskEnv):
     # the corner's slots, front row first; bowls and plates are dealt to them at random. The inner column is just
     # outside the agent view's field (19 degrees off its axis) at the height of a bowl's rim, even after jitter:
     # a bowl or plate seen at the edge of the picture at home would tell how many are left.
-    SLOTS = {"lite": ((0.42, 0.50), (0.42, 0.595), (0.53, 0.50), (0.53, 0.595)),
-             "full": ((0.42, 0.50), (0.42, 0.595), (0.53, 0.50), (0.53, 0.595), (0.33, 0.50), (0.33, 0.595))}
+    SLOTS = {"lite": ((0.42, 0.515), (0.42, 0.61), (0.51, 0.515), (0.51, 0.61)),
+             "full": ((0.42, 0.515), (0.42, 0.61), (0.51, 0.515), (0.51, 0.61), (0.60, 0.515), (0.60, 0.61))}
 
     def __init__(self, variant: str = "lite", horizon: int | None = None):
         xs, ys = zip(*self.SLOTS[variant]) if variant in self.SLOTS else ((0.5,), (0.47,))
