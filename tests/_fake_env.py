@@ -45,7 +45,9 @@ class CueEnv(gym.Env):
         self.t += 1
         success = self.t == self.decide_at and np.sign(action[0]) == self.cue
         done = self.t >= self.decide_at
-        return self._obs(), float(success), bool(done), False, {"success": bool(success), "memory_value": self.cue}
+        # the next action is the cue-dependent choice: the evaluator's "reached decision"
+        info = {"success": bool(success), "memory_value": self.cue, "memory_needed": self.t == self.decide_at - 1}
+        return self._obs(), float(success), bool(done), False, info
 
 
 gym.register("remembench/FakeCue-lite-v0", entry_point=CueEnv)

@@ -103,7 +103,8 @@ def test_tables_report_trial_counts():
     cats = category_table([res], {"FakeCue": "spatial"})
     assert cats["spatial"] == {"successes": 2, "trials": 2, "tasks": ["FakeCue"], "success": 1.0}
     md = markdown_table([{"policy": "p", **res.to_dict()}], cats)
-    assert "| p | FakeCue | 1.00 (2/2) | 2 |" in md
+    assert "| p | FakeCue | 1.00 (2/2) | 2/2 | 2 |" in md  # both trials reached the decision step
+    assert res.to_dict()["reached_decision"] == 2
 
 
 def test_invalid_rollout_config():
