@@ -49,6 +49,9 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
                           "config.json").read_text())
         assert cfg["config"]["memory_steps"] == c["n"]  # each cell really trained its own memory budget
     assert (out / "scaling.png").stat().st_size > 0
+    with pytest.raises(ValueError, match="exceeds the training windows"):
+        main(["experiment", "scaling", "--task", "CookMeat", "--n", "16", "--episodes", "2", "--trials", "1",
+              "--encoder", "patch4", "--out", str(out), *toy])
 
 
 def test_category_table_pools_tasks_and_averages_categories():

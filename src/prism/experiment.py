@@ -92,9 +92,15 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
 
     dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id)
     runs = [(n, seed, f"{task}-{variant}-{policy}-n{n}-seed{seed}") for n in memory for seed in seeds]
-    trained = train_in_parallel([run_config_for(policy, dataset, out / "runs", name, recipe=recipe, seed=seed,
-                                                overrides=[*overrides, f"model.memory_steps={n}"], encoder_id=encoder_id)
-                                 for n, seed, name in runs], processes=train_processes)
+    configs = [run_config_for(policy, dataset, out / "runs", name, recipe=recipe, seed=seed,
+                              overrides=[*overrides, f"model.memory_steps={n}"], encoder_id=encoder_id)
+               for n, seed, name in runs]
+    window = configs[0].data.memory_steps
+    if window is not None and max(memory) > window:
+        raise ValueError(f"memory n={max(memory)} exceeds the training windows (data.memory_steps={window}): "
+                         f"such a budget would never see more than {window} steps; add the override "
+                         f"data.memory_steps={max(memory)} so every cell trains on the same, long enough windows")
+    trained = train_in_parallel(configs, processes=train_processes)
     cells = []
     for (n, seed, name), (policy_dir, seconds_train) in zip(runs, trained):
         result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir, out / "runs" / name / "eval",
