@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 
@@ -30,16 +29,6 @@ def prepare_data(task: str, variant: str, episodes: int, out_dir: Path, *, worke
     collect(task, episodes, dataset, workers=workers, seed=seed, variant=variant)
     open_feature_cache(dataset, encoder_id, rebuild=True).close()  # reused while it matches
     return dataset
-
-
-@dataclass
-class TrainEvalResult:
-    policy: str
-    task: str
-    policy_dir: Path
-    result: dict          # RolloutResult.to_dict()
-    seconds_train: float
-    seconds_eval: float
 
 
 def run_config_for(policy: str, dataset: Path, runs_dir: Path, run_name: str, *, recipe: str = "quickstart.yaml",
@@ -68,14 +57,8 @@ def train_in_parallel(run_configs: list, processes: int = 2) -> list[tuple[Path,
     with one progress bar per run read from its metrics log. Returns (policy_dir, seconds) per
     run. Each run resumes from its own checkpoints, so an interrupted call loses no finished work.
     With ``processes=1`` the runs train one after the other in this process."""
-    from .train import train
-
     if processes <= 1 or len(run_configs) <= 1:
-        out = []
-        for rc in run_configs:
-            t0 = time.perf_counter()
-            out.append((train(rc), time.perf_counter() - t0))
-        return out
+        return [(Path(d), s) for d, s in map(_train_in_child, run_configs)]
 
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -133,20 +116,3 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path, eval
     write_report([rollout], eval_dir, result_file, policy, str(policy_dir), ckpt.memory_stride,
                  extra={"settings": settings})
     return rollout.to_dict(), time.perf_counter() - t0
-
-
-def train_and_evaluate(policy: str, task: str, variant: str, dataset: Path, runs_dir: Path, run_name: str, *,
-                       recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch16",
-                       seed: int = 0, trials: int = 20, eval_seeds: tuple[int, ...] = (0,), num_envs: int = 2,
-                       videos: int = 1, eval_dir: Path | None = None) -> TrainEvalResult:
-    from .train import train
-
-    rc = run_config_for(policy, dataset, runs_dir, run_name, recipe=recipe, overrides=overrides,
-                        encoder_id=encoder_id, seed=seed)
-    t0 = time.perf_counter()
-    policy_dir = train(rc)
-    seconds_train = time.perf_counter() - t0
-    result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
-                                           Path(eval_dir or Path(runs_dir) / run_name / "eval"), trials=trials,
-                                           eval_seeds=eval_seeds, num_envs=num_envs, videos=videos)
-    return TrainEvalResult(policy, task, policy_dir, result, seconds_train, seconds_eval)
