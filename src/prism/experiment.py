@@ -56,7 +56,7 @@ def category_markdown(table: dict[str, dict[str, dict]]) -> str:
 
 def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path, *, episodes: int, trials: int,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
-             recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch16",
+             recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
              train_processes: int = 2) -> dict:
     from .pipeline import evaluate_policy, prepare_data, run_config_for, train_in_parallel
 
@@ -87,7 +87,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
 def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism", seeds: list[int] = (0,),
                 episodes: int, trials: int, eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2,
                 num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
-                encoder_id: str = "patch16", train_processes: int = 2) -> dict:
+                encoder_id: str = "patch4", train_processes: int = 2) -> dict:
     from .pipeline import evaluate_policy, prepare_data, run_config_for, train_in_parallel
 
     dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id)
@@ -153,7 +153,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_argument("--train-processes", type=int, default=2,
                         help="runs trained at once, one process and one torch thread each (1: in turn)")
     common.add_argument("--recipe", default="quickstart.yaml", help="training config (file or name in configs/)")
-    common.add_argument("--encoder", default="patch16", help="frozen encoder id for the feature cache")
+    common.add_argument("--encoder", default="patch4", help="frozen encoder id for the feature cache (the quickstart recipe's)")
     common.add_argument("--out", type=Path, required=True)
     common.add_argument("overrides", nargs="*", help="training overrides for every cell, e.g. train.max_steps=300")
     g = sub.add_parser("grid", parents=[common], help="tasks x policies x seeds, category table")

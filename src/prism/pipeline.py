@@ -19,7 +19,7 @@ def configs_dir() -> Path:
 
 
 def prepare_data(task: str, variant: str, episodes: int, out_dir: Path, *, workers: int = 2, seed: int = 0,
-                 encoder_id: str = "patch16") -> Path:
+                 encoder_id: str = "patch4") -> Path:
     """Collect ``episodes`` expert demonstrations (resumable) and build their feature cache."""
     from remembench.collect import collect
 
@@ -32,7 +32,7 @@ def prepare_data(task: str, variant: str, episodes: int, out_dir: Path, *, worke
 
 
 def run_config_for(policy: str, dataset: Path, runs_dir: Path, run_name: str, *, recipe: str = "quickstart.yaml",
-                   overrides: list[str] = (), encoder_id: str = "patch16", seed: int = 0):
+                   overrides: list[str] = (), encoder_id: str = "patch4", seed: int = 0):
     """The RunConfig of one pipeline training run: the recipe file plus the pipeline's overrides."""
     from .run_config import RunConfig
 

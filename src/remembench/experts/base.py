@@ -9,6 +9,7 @@ where memory matters.
 
 from __future__ import annotations
 
+import itertools
 from typing import Any, Iterator
 
 import numpy as np
@@ -39,6 +40,8 @@ class Expert:
         self.info = info
         self.skills = Skills(self.env, self.rng, self.noise)
         self._plan = self.plan()
+        if np.abs(self.env.base_offset()).max() > 0.01:  # full variants start away: navigate first
+            self._plan = itertools.chain(self.skills.drive(), self._plan)
 
     def act(self, obs, info) -> np.ndarray:
         self.info = info

@@ -34,6 +34,10 @@ class _ObjectSetExpert(Expert):
                 target = self.obj_pos(names[0])
             else:  # a wrong guess: reach for where an item would be (this fails the episode)
                 target = np.array([src[0], src[1], TOP_Z + 0.02])
+            pick_base = env.PICK_BASE_OFFSET[env.variant]
+            if any(pick_base):  # drive closer to the source, arm raised out of the way
+                yield from sk.move(HOME, tol=0.02)
+                yield from sk.drive(pick_base)
             for _ in range(3):  # the source is in view while picking: a slipped grasp is seen and retried
                 yield from sk.move([target[0], target[1], CARRY_Z], tol=0.02)
                 yield from sk.pick(target, CARRY_Z, approach=0.04)
@@ -41,6 +45,8 @@ class _ObjectSetExpert(Expert):
                 if self.holding() or not names:
                     break
                 target = self.obj_pos(names[0])
+            if any(pick_base):
+                yield from sk.drive()
             yield from self.put_inside(env.moved())
             self.memory -= 1  # one fewer at the source (counted, not seen: the source is out of view)
             yield from sk.move(HOME, tol=0.006)
@@ -100,6 +106,9 @@ class _ObjectSetExpert(Expert):
         env, sk = self.env, self.skills
         box = env.container
         sk.gripper = GRIPPER_CLOSED
+        close_base = env.CLOSE_BASE_OFFSET[env.variant]
+        if any(close_base):
+            yield from sk.drive(close_base)
         z = box.top_z + box.height - PUSH_BELOW_TOP
         a0 = box.door_angle(env.sim, 0)
         start = box.push_point(0, a0, PUSH_RADIUS, PUSH_CLEAR + 0.02)

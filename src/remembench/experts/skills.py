@@ -15,6 +15,7 @@ POS_SCALE = 0.05  # metres per unit action (OSC output_max)
 ROT_SCALE = 0.5  # radians per unit action
 GRIPPER_OPEN, GRIPPER_CLOSED = -1.0, 1.0
 STALL_STEPS, STALL_RADIUS, STALL_MOTION = 6, 0.04, 0.0015
+BASE_DEADBAND = 0.25  # base commands below this do not overcome the wheels' joint friction (ROBOSUITE-NOTES)
 
 
 def _axis_angle(R: np.ndarray) -> np.ndarray:
@@ -35,6 +36,7 @@ class Skills:
         self.noise = float(noise)
         self.arm_slice = slice(*env.robots[0]._action_split_indexes["right"])
         self.grip_index = env.robots[0]._action_split_indexes["right_gripper"][0]
+        self.base_index = env.robots[0]._action_split_indexes["base"][0]
         self.action_dim = env.action_dim
         self.gripper = GRIPPER_OPEN
         self.target_rot = self.eef_rot().copy()  # hold the start orientation (fingers down)
@@ -83,6 +85,27 @@ class Skills:
                     and np.ptp(np.array(recent), axis=0).max() < STALL_MOTION):
                 return
             yield self.action_toward(target, max_speed=max_speed)
+
+    def drive(self, offset=(0.0, 0.0), tol: float = 0.01, budget: int = 600,
+              settle: int = 10) -> Iterator[np.ndarray]:
+        """Drive the base (forward/side, no yaw) to ``offset`` from its work pose, arm held in the
+        base frame. The command adds the friction deadband, else the base stalls ~9 cm short."""
+        goal = np.asarray(offset, float)
+        for _ in range(budget):
+            err = goal - self.env.base_offset()
+            if np.abs(err).max() < tol:
+                break
+            cmd = np.where(np.abs(err) < tol / 2, 0.0, np.sign(err) * np.minimum(1.0, BASE_DEADBAND + 3.0 * np.abs(err)))
+            if self.noise > 0:
+                cmd = cmd + self.rng.normal(0, self.noise, 2)
+            a = np.zeros(self.action_dim, dtype=np.float32)
+            a[self.base_index:self.base_index + 2] = np.clip(cmd, -1, 1)
+            a[self.grip_index] = self.gripper
+            yield a
+        for _ in range(settle):  # zero command brakes; let the arm catch up with the stopped base
+            a = np.zeros(self.action_dim, dtype=np.float32)
+            a[self.grip_index] = self.gripper
+            yield a
 
     def move_via(self, waypoints, tol: float = 0.01, budget: int = 80) -> Iterator[np.ndarray]:
         for i, w in enumerate(waypoints):

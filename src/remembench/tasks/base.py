@@ -37,6 +37,7 @@ CONTROL_FREQ = 20
 # 5 ms physics steps (robosuite uses 2 ms): 10 substeps per control step, 2.5x fewer the controller and physics calls per control step,
 # which is most of the cost; grasps and lever contacts stay stable at this step.
 SIM_TIMESTEP = 0.005
+BASE_JOINTS = ("mobilebase0_joint_mobile_forward", "mobilebase0_joint_mobile_side")
 PARK_POS = np.array([-2.2, 2.4, 0.05])  # where unused pooled objects wait, out of every camera's view
 
 
@@ -57,6 +58,11 @@ class KitchenTaskEnv(ManipulationEnv):
     MEMORY_VARIABLE: ClassVar[str] = ""
     HORIZONS: ClassVar[dict[str, int]] = {"lite": 400, "full": 1200}
     DESCRIPTION: ClassVar[str] = ""
+    # Full variants start the base away from its work pose, so every full episode begins by
+    # driving there (lite variants start parked and never drive; same action space in both).
+    FULL_START_X: ClassVar[tuple[float, float]] = (-0.40, -0.20)  # metres behind the work pose
+    FULL_START_Y: ClassVar[tuple[float, float]] = (0.45, 0.80)  # metres to one side
+    FULL_START_SIDES: ClassVar[tuple[float, ...]] = (-1.0, 1.0)  # which sides (+1: left), drawn per episode
 
     def __init__(self, variant: str = "lite", horizon: int | None = None):
         if variant not in self.HORIZONS:
@@ -149,8 +155,25 @@ class KitchenTaskEnv(ManipulationEnv):
             self.park_object(name)
         self.spec = self.sample_episode(self.episode_rng)
         self.apply_episode(self.spec)
+        self.spec.params["base_start"] = self.place_base(self.episode_rng)
         self.sim.forward()
         self.update_fixture_visuals()
+
+    def place_base(self, rng: np.random.Generator) -> list[float]:
+        """Set the base's start offset from the work pose (x forward, y left; zero in lite variants).
+        Drawn after the episode's parameters, so adding it left every lite episode unchanged."""
+        if self.variant != "full":
+            return [0.0, 0.0]
+        x = float(rng.uniform(*self.FULL_START_X))
+        y = float(rng.choice(self.FULL_START_SIDES) * rng.uniform(*self.FULL_START_Y))
+        for joint, value in zip(BASE_JOINTS, (x, y)):
+            self.sim.data.set_joint_qpos(joint, value)
+            self.sim.data.set_joint_qvel(joint, 0.0)
+        return [x, y]
+
+    def base_offset(self) -> np.ndarray:
+        """The base's (x, y) from its work pose: the forward and side joints (the base never yaws here)."""
+        return np.array([self.sim.data.get_joint_qpos(j) for j in BASE_JOINTS], dtype=float)
 
     # ----- per step -----
     def _post_action(self, action):

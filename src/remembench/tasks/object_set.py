@@ -11,6 +11,8 @@ back to an empty source (a wrong guess of the count in either direction) fails t
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import numpy as np
 
 from remembench.kitchen.fixtures import Cabinet, Counter, Microwave, Saucer
@@ -46,6 +48,11 @@ class ObjectSetTaskEnv(KitchenTaskEnv):
     ITEM_PREFIX = "item"
     SOURCE = SOURCE_XY  # centre of the source area (the cue: hover here and count)
     SOURCE_RADIUS = 0.085  # its radius (a plate's rim, a corner of the counter)
+    # where the expert parks the base (offset from the work pose) to pick from the source: the full
+    # variants' farther slots are out of a parked arm's reach, so it drives there and back
+    PICK_BASE_OFFSET: ClassVar[dict[str, tuple[float, float]]] = {"lite": (0.0, 0.0), "full": (0.0, 0.0)}
+    FULL_START_SIDES = (1.0,)  # the container's open door reaches into the right-hand aisle: a base driving in from there shuts it
+    CLOSE_BASE_OFFSET: ClassVar[dict[str, tuple[float, float]]] = {"lite": (0.0, 0.0), "full": (0.0, 0.0)}  # to shut the door
 
     def build_scene(self):
         self.add_fixture(Counter("counter", COUNTER_X, COUNTER_Y, TOP_Z))
@@ -112,7 +119,8 @@ class ObjectSetTaskEnv(KitchenTaskEnv):
         self.home_still = self.home_still + 1 if still and np.linalg.norm(p - HOME) < HOME_TOL else 0
         self._last_eef = p
         # reaching down to a source with none of the items left is a wrong guess of the count: it fails the episode
-        if self.near_source(p) and p[2] < TOP_Z + 0.06 and self.remaining() == 0:
+        # (not while holding one: lifting the last item takes it out of the count before the hand is up)
+        if self.near_source(p) and p[2] < TOP_Z + 0.06 and self.remaining() == 0 and not self.holding_any():
             self.overreached = True
 
     def extra_success(self) -> bool:
@@ -240,6 +248,8 @@ class RelocateBowls(ObjectSetTaskEnv):
     DESCRIPTION = "Move every bowl (not the plates) into the cabinet, then close the cabinet door."
     ITEM_PREFIX = "bowl"
     NUM_PLATES = 2
+    PICK_BASE_OFFSET = {"lite": (0.0, 0.0), "full": (0.0, 0.22)}
+    CLOSE_BASE_OFFSET = {"lite": (0.0, 0.0), "full": (0.0, -0.22)}  # the wider full cabinet's door swings far right
     # the corner's slots, front row first; bowls and plates are dealt to them at random. The inner column is just
     # outside the agent view's field (19 degrees off its axis) at the height of a bowl's rim, even after jitter:
     # a bowl or plate seen at the edge of the picture at home would tell how many are left.
