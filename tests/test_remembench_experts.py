@@ -74,3 +74,48 @@ def test_expert_actions_have_the_env_action_shape():
     expert.reset(obs, info)
     a = expert.act(obs, info)
     assert a.shape == (11,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+
+
+def test_full_variant_starts_away_and_lite_starts_parked():
+    lite, full = cached_env("CookMeat"), cached_env("CookMeat", "full")
+    _, info = lite.reset(seed=3)
+    assert info["params"]["base_start"] == [0.0, 0.0]
+    assert np.allclose(lite.unwrapped.sim_env.base_offset(), 0.0)
+    _, info = full.reset(seed=3)
+    x, y = info["params"]["base_start"]
+    se = full.unwrapped.sim_env
+    assert se.FULL_START_X[0] <= x <= se.FULL_START_X[1] and se.FULL_START_Y[0] <= abs(y) <= se.FULL_START_Y[1]
+    assert np.allclose(se.base_offset(), [x, y])
+    _, again = full.reset(seed=3)
+    assert again["params"]["base_start"] == [x, y]  # seeded like everything else in the episode
+
+
+def test_drive_brings_the_base_to_its_work_pose_with_the_arm_along():
+    env = cached_env("CookMeat", "full")
+    obs, info = env.reset(seed=0)
+    expert = remembench.make_expert(env, seed=0)
+    expert.reset(obs, info)
+    se = env.unwrapped.sim_env
+    arm_in_base = obs["robot0_base_to_eef_pos"].copy()
+    for step in range(120):
+        obs, *_ = env.step(expert.act(obs, info))
+        if np.abs(se.base_offset()).max() < 0.01:
+            break
+    assert np.abs(se.base_offset()).max() < 0.01, f"base still at {se.base_offset()} after {step + 1} steps"
+    assert np.abs(obs["robot0_base_to_eef_pos"] - arm_in_base).max() < 0.03  # the arm rode along, held in the base frame
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", LITE_TASKS)
+def test_expert_solves_full_task(task):
+    env = cached_env(task, "full")
+    for seed in (0, 1):
+        res = run_expert_episode(env, seed=seed)
+        assert res.success, f"{task}-full seed {seed}: expert failed after {res.steps} steps"
+
+
+def test_expert_drives_in_and_solves_a_full_task():
+    """The default suite's full-variant run (all eight are in the slow test above)."""
+    env = cached_env("WashAndReturnToContainer", "full")
+    res = run_expert_episode(env, seed=1)
+    assert res.success and res.steps < env.unwrapped.horizon
