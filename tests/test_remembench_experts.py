@@ -119,3 +119,26 @@ def test_expert_drives_in_and_solves_a_full_task():
     env = cached_env("WashAndReturnToContainer", "full")
     res = run_expert_episode(env, seed=1)
     assert res.success and res.steps < env.unwrapped.horizon
+
+
+def test_expert_opens_the_latched_microwave_with_its_button():
+    """MicrowaveBreadsticks-full starts with the door latched: the expert drives in front of the panel and
+    presses the button; the press (read from the button's joint) releases the latch and the door swings open."""
+    env = cached_env("MicrowaveBreadsticks", "full")
+    obs, info = env.reset(seed=2)
+    assert obs["instruction"].startswith("Open the microwave")
+    se = env.unwrapped.sim_env
+    mw = se.container
+    assert mw.latched(se.sim) and mw.door_angle(se.sim, 0) < 0.05
+    expert = remembench.make_expert(env, seed=2)
+    expert.reset(obs, info)
+    pressed_at = None
+    for step in range(260):
+        obs, _, _, _, info = env.step(expert.act(obs, info))
+        if pressed_at is None and mw.button_pressed(se.sim):
+            pressed_at = step
+        if mw.door_angle(se.sim, 0) > 1.45 and np.abs(se.base_offset()).max() < 0.02:
+            break
+    assert pressed_at is not None, "the button never went in"
+    assert not mw.latched(se.sim) and mw.door_angle(se.sim, 0) > 1.45, "the door did not swing open"
+    assert np.abs(se.base_offset()).max() < 0.02  # and the base is back at its work pose

@@ -133,7 +133,30 @@ class _ObjectSetExpert(Expert):
 
 
 class MicrowaveBreadsticksExpert(_ObjectSetExpert):
-    pass
+    def plan(self):
+        if self.env.starts_closed:
+            yield from self.open_with_button()
+        yield from super().plan()
+
+    def open_with_button(self):
+        """Drive in front of the panel, press the "open" button with closed fingers, back off, drive back and
+        let the released door swing open."""
+        env, sk = self.env, self.skills
+        mw = env.container
+        yield from sk.drive(env.PRESS_BASE_OFFSET)
+        sk.gripper = GRIPPER_CLOSED
+        front, push = mw.button_front(env.sim)
+        yield from sk.move(front - 0.06 * push, tol=0.01)
+        yield from sk.move(front + 0.02 * push, tol=0.005, budget=40, max_speed=0.3,
+                           until=lambda: not mw.latched(env.sim))
+        yield from sk.move(front - 0.10 * push, tol=0.02)
+        yield from sk.move(HOME, tol=0.03)
+        yield from sk.drive()
+        for _ in range(80):  # it comes to rest square (~1.57 rad; its spring aims further, the panel's wall stops it)
+            if mw.door_angle(env.sim, 0) > 1.45:
+                break
+            yield sk.hold()
+        sk.gripper = GRIPPER_OPEN
 
 
 class RelocateBowlsExpert(_ObjectSetExpert):

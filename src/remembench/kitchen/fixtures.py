@@ -534,6 +534,9 @@ class Microwave(_DoorBox):
     door_stiffness: float = 0.3  # N m / rad: weak enough for the arm to push the door shut against it
     latch_angle: float = 0.05  # a door pushed closer than this latches
     button_travel: float = 0.008
+    # how much farther than a flush 1.2 cm the button stands out: a hand pressing a flush button has its wrist
+    # against the box's side wall first (the panel is at the box's end)
+    button_reach: float = 0.0
     press_threshold: float = 0.004
     _button_adr: int = field(default=-1, init=False, repr=False)
     _swung: bool = field(default=False, init=False, repr=False)
@@ -557,11 +560,12 @@ class Microwave(_DoorBox):
         mjcf.box(root, f"{self.name}_panel", (-d / 2 + 0.01, by, h / 2), (0.01, self.panel / 2 - 0.001, h / 2 - t), DARK_RGBA)
         # the button: a square cap on the panel face that slides in (+x); the box is its parent, so MuJoCo
         # skips their contacts and the cap can sink into the panel
-        btn = mjcf.body(root, f"{self.name}_button", pos=(-d / 2 - 0.006, by, h * 0.35))
-        mjcf.inertial(btn, 0.02, (0.006, 0.015, 0.015))
+        hx = 0.006 + self.button_reach / 2  # half-length of the cap out of the panel face
+        btn = mjcf.body(root, f"{self.name}_button", pos=(-d / 2 - hx, by, h * 0.35))
+        mjcf.inertial(btn, 0.02, (hx, 0.015, 0.015))
         mjcf.joint(btn, f"{self.name}_button_joint", "slide", (1, 0, 0), (0.0, self.button_travel), damping=0.5,
                    stiffness="300", springref="-0.002")
-        mjcf.geom(btn, f"{self.name}_button_cap", "box", (0, 0, 0), (0.006, 0.016, 0.016), (0.30, 0.75, 0.35, 1))
+        mjcf.geom(btn, f"{self.name}_button_cap", "box", (0, 0, 0), (hx, 0.016, 0.016), (0.30, 0.75, 0.35, 1))
         mjcf.box(root, f"{self.name}_display", (-d / 2 - 0.001, by, h * 0.75), (0.001, 0.02, 0.012),
                  (0.25, 0.55, 0.85, 1), collide=False)
 
@@ -588,6 +592,11 @@ class Microwave(_DoorBox):
 
     def button_pos(self, sim) -> np.ndarray:
         return np.array(sim.data.get_body_xpos(f"{self.name}_button"))
+
+    def button_front(self, sim) -> np.ndarray:
+        """World centre of the button cap's front face, and the direction a press pushes it (box +x)."""
+        push = np.array(sim.data.get_body_xmat(f"{self.name}_button")).reshape(3, 3)[:, 0]
+        return self.button_pos(sim) - (0.006 + self.button_reach / 2) * push, push
 
     def latched(self, sim) -> bool:
         """The latch holds the door shut (the door spring's reference is the closed angle)."""

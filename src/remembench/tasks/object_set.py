@@ -187,12 +187,20 @@ class MicrowaveBreadsticks(ObjectSetTaskEnv):
     ITEM_PREFIX = "breadstick"
 
     SLOT_PITCH = 0.072  # breadsticks are 3.2 cm wide
+    # full: the door starts latched shut and the robot opens it with the button, from a base parked this far
+    # right (in front of the panel; from the work pose the elbow meets the microwave's top edge first)
+    PRESS_BASE_OFFSET = (0.0, -0.40)
+
+    @property
+    def starts_closed(self) -> bool:
+        return self.variant == "full"
 
     def build_container(self):
         panel = 0.06
         width = self.cavity_width(max(self.COUNTS[self.variant])) + 0.03 + panel
         return Microwave("microwave", container_center(width), width=width, depth=CONTAINER_DEPTH, height=0.38,
-                         top_z=TOP_Z, yaw=CONTAINER_YAW, panel=panel, open_angle=OPEN_ANGLE, max_angle=OPEN_ANGLE + 0.2)
+                         top_z=TOP_Z, yaw=CONTAINER_YAW, panel=panel, open_angle=OPEN_ANGLE, max_angle=OPEN_ANGLE + 0.2,
+                         button_reach=0.03 if self.variant == "full" else 0.0)  # full: the robot presses it
 
     def build_source(self):
         if self.variant == "full":  # three breadsticks side by side need a bigger plate
@@ -212,6 +220,8 @@ class MicrowaveBreadsticks(ObjectSetTaskEnv):
         bread = str(rng.choice(list(BREAD)))
         plate = str(rng.choice(list(PLATE_COLORS)))
         instruction = "Put all the breadsticks from the plate into the microwave, then close the microwave."
+        if self.starts_closed:
+            instruction = "Open the microwave, put all the breadsticks from the plate into it, then close it."
         # Where the plate sits varies, and the breadstick taken first lies left or right of the plate's centre at
         # random, in the same two places whatever the count: the first trip (and the faint trace it leaves in the
         # robot's state, e.g. the parked base's creep) is then alike for every count.
@@ -224,6 +234,8 @@ class MicrowaveBreadsticks(ObjectSetTaskEnv):
 
     def apply_episode(self, spec):
         self._open_container()
+        if self.starts_closed:
+            self.container.set_closed(self.sim)
         first = 0.035 * (max(self.COUNTS[self.variant]) - 1)  # the row of the largest count, centred on the plate
         px, py = spec.params["plate_xy"]
         self.plate.pos = (px, py, TOP_Z)
