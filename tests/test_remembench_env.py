@@ -66,9 +66,10 @@ def test_render_false_has_no_image_keys():
     assert obs in env.observation_space
 
 
+@pytest.mark.parametrize("variant", ["lite", "full"])
 @pytest.mark.parametrize("task", LITE_TASKS)
-def test_reset_is_deterministic_per_seed(task):
-    env = cached_env(task, render=True)
+def test_reset_is_deterministic_per_seed(task, variant):
+    env = cached_env(task, variant, render=True)
     obs_a, info_a = env.reset(seed=7)
     state_a = env.unwrapped.get_state()
     for _ in range(3):
@@ -97,11 +98,12 @@ def test_same_seed_gives_same_frames_after_steps():
         np.testing.assert_array_equal(runs[0][key], runs[1][key])
 
 
+@pytest.mark.parametrize("variant", ["lite", "full"])
 @pytest.mark.parametrize("task", LITE_TASKS)
-def test_gymnasium_env_checker_passes(task):
+def test_gymnasium_env_checker_passes(task, variant):
     from gymnasium.utils.env_checker import check_env
 
-    env = cached_env(task, render=True)
+    env = cached_env(task, variant, render=True)
     check_env(env, skip_render_check=True)
 
 
