@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from prism.experiment import category_markdown, category_rows
+from prism.experiment import category_markdown, category_rows, task_markdown
 
 
 def test_quickstart_smoke_end_to_end(tmp_path):
@@ -68,3 +68,16 @@ def test_category_table_pools_tasks_and_averages_categories():
     md = category_markdown(table)
     assert "| prism | 0.90 (9/10) | 0.60 (12/20) | 0.75 |" in md
     assert "| prism-nomem | – | 0.30 (3/10) | 0.30 |" in md
+
+
+def test_task_table_pools_seeds_and_counts_reached_decisions():
+    cells = [
+        {"policy": "prism", "task": "CookMeat", "successes": 8, "trials": 10, "reached_decision": 9},
+        {"policy": "prism", "task": "CookMeat", "successes": 6, "trials": 10, "reached_decision": 10},
+        {"policy": "prism-nomem", "task": "CookMeat", "successes": 3, "trials": 10, "reached_decision": 10},
+        {"policy": "prism", "task": "RetrieveOil", "successes": 1, "trials": 4, "reached_decision": None},
+    ]
+    md = task_markdown(cells)
+    assert "| task | prism | prism-nomem |" in md
+    assert "| CookMeat | 0.70 (14/20, reached decision 19/20) | 0.30 (3/10, reached decision 10/10) |" in md
+    assert "| RetrieveOil | 0.25 (1/4) | – |" in md

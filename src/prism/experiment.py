@@ -54,6 +54,27 @@ def category_markdown(table: dict[str, dict[str, dict]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def task_markdown(cells: list[dict]) -> str:
+    """Task x policy: success (successes/trials) pooled over training seeds, and how many trials reached
+    the memory-dependent decision (manipulation failures before it are not memory failures)."""
+    policies = list(dict.fromkeys(c["policy"] for c in cells))
+    tasks = list(dict.fromkeys(c["task"] for c in cells))
+    lines = ["| task | " + " | ".join(policies) + " |", "|---" * (len(policies) + 1) + "|"]
+    for task in tasks:
+        row = []
+        for policy in policies:
+            mine = [c for c in cells if c["task"] == task and c["policy"] == policy]
+            if not mine:
+                row.append("–")
+                continue
+            k, n = sum(c["successes"] for c in mine), sum(c["trials"] for c in mine)
+            reached = [c.get("reached_decision") for c in mine]
+            tail = f", reached decision {sum(reached)}/{n}" if None not in reached else ""
+            row.append(f"{k / n:.2f} ({k}/{n}{tail})")
+        lines.append(f"| {task} | " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path, *, episodes: int, trials: int,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
@@ -74,7 +95,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
             print(f"{name}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
             write_json(out / "results.json", {"cells": cells})
     table = category_rows(cells)
-    md = category_markdown(table)
+    md = category_markdown(table) + "\n" + task_markdown(cells)
     (out / "table.md").write_text(md)
     data = {"cells": cells, "categories": table, "markdown": md, "tasks": tasks, "policies": policies,
             "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
