@@ -63,7 +63,8 @@ class SyntheticHistoryDataset(Dataset):
 
     def policy_overrides(self):
         return dict(state_dim=self.state_dim, action_dim=self.action_dim, cameras=self.cameras,
-                    tokens_per_camera=self.k, feature_dim=self.d, memory_steps=self.t, chunk_size=self.h)
+                    tokens_per_camera=self.k, feature_dim=self.d, memory_steps=self.t, chunk_size=self.h,
+                    num_objects=4)
 
     def observation_adapter(self):
         return {"state_keys": [f"s{i}" for i in range(self.state_dim)], "cameras": list(self.cameras)}

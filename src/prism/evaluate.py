@@ -74,13 +74,17 @@ class Checkpoint:
             raise EvaluationError(f"checkpoint {self.path} was trained on {self.tasks}, not on {task!r}; "
                                   "evaluate one of those, or pass --allow-other-task to run it anyway")
 
+    def env_options(self) -> dict:
+        """Env options the policy's inputs need beyond the defaults (privileged object coordinates)."""
+        return {"object_coords": True} if self.adapter.object_coords else {}
+
     def check_layout(self, task: str, variant: str, camera_size: int) -> None:
         """Build one env and check its observation against the adapter and the policy config."""
         import numpy as np
 
         import remembench
 
-        env = remembench.make(task, variant, camera_size=camera_size)
+        env = remembench.make(task, variant, camera_size=camera_size, **self.env_options())
         try:
             obs, _ = env.reset(seed=0)
         finally:
@@ -103,6 +107,7 @@ def evaluate_checkpoint(ckpt: Checkpoint, cfg: RolloutConfig, device: str = "cpu
     import torch
 
     torch.set_num_threads(threads)
+    cfg.env_kwargs = {**ckpt.env_options(), **cfg.env_kwargs}
     agent = PolicyAgent(ckpt.policy, ckpt.adapter, memory_stride=ckpt.memory_stride, device=device)
     return run_rollouts(agent, cfg, progress=progress)
 

@@ -79,11 +79,13 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
              train_processes: int = 2) -> dict:
-    from .pipeline import evaluate_policy, prepare_data, run_config_for, train_in_parallel
+    from .pipeline import evaluate_policy, needs_object_coords, prepare_data, run_config_for, train_in_parallel
 
     cells = []
     for task in tasks:
-        dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id)
+        # one dataset per task for every policy; with object coordinates if any policy reads them
+        dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id,
+                               object_coords=needs_object_coords(policies))
         runs = [(policy, seed, f"{task}-{variant}-{policy}-seed{seed}") for policy in policies for seed in seeds]
         trained = train_in_parallel([run_config_for(policy, dataset, out / "runs", name, recipe=recipe,
                                                     overrides=list(overrides), encoder_id=encoder_id, seed=seed)
@@ -109,9 +111,10 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
                 episodes: int, trials: int, eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2,
                 num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
                 encoder_id: str = "patch4", train_processes: int = 2) -> dict:
-    from .pipeline import evaluate_policy, prepare_data, run_config_for, train_in_parallel
+    from .pipeline import evaluate_policy, needs_object_coords, prepare_data, run_config_for, train_in_parallel
 
-    dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id)
+    dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id,
+                           object_coords=needs_object_coords([policy]))
     runs = [(n, seed, f"{task}-{variant}-{policy}-n{n}-seed{seed}") for n in memory for seed in seeds]
     configs = [run_config_for(policy, dataset, out / "runs", name, recipe=recipe, seed=seed,
                               overrides=[*overrides, f"model.memory_steps={n}"], encoder_id=encoder_id)

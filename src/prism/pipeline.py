@@ -18,15 +18,26 @@ def configs_dir() -> Path:
     return Path(__file__).resolve().parents[2] / "configs"
 
 
+def needs_object_coords(policies) -> bool:
+    """Whether any of these policies reads per-object pixel coordinates (its config has num_objects)."""
+    import dataclasses
+
+    from .policies.registry import policy_spec
+
+    return any("num_objects" in {f.name for f in dataclasses.fields(policy_spec(p).config_class)} for p in policies)
+
+
 def prepare_data(task: str, variant: str, episodes: int, out_dir: Path, *, workers: int = 2, seed: int = 0,
-                 encoder_id: str = "patch4") -> Path:
-    """Collect ``episodes`` expert demonstrations (resumable) and build their feature cache."""
+                 encoder_id: str = "patch4", object_coords: bool = False) -> Path:
+    """Collect ``episodes`` expert demonstrations (resumable) and build their feature cache.
+    ``object_coords``: also record the objects' agent-view pixel coordinates (for sam2act); such a
+    collection goes to its own file, as a resumed collection must keep its settings."""
     from remembench.collect import collect
 
     from .data.features import open_feature_cache
 
-    dataset = Path(out_dir) / f"{task}-{variant}.hdf5"
-    collect(task, episodes, dataset, workers=workers, seed=seed, variant=variant)
+    dataset = Path(out_dir) / f"{task}-{variant}{'-coords' if object_coords else ''}.hdf5"
+    collect(task, episodes, dataset, workers=workers, seed=seed, variant=variant, object_coords=object_coords)
     open_feature_cache(dataset, encoder_id, rebuild=True).close()  # reused while it matches
     return dataset
 

@@ -53,7 +53,8 @@ RESUMABLE_CHANGES = ("output_dir", "data.num_workers", "train.log_every", "train
                      "train.keep_checkpoints", "train.tensorboard", "train.progress", "train.device",
                      "train.threads")
 # What the dataset must say about the observation layout (HistoryDataset.policy_overrides()).
-DATA_LAYOUT_KEYS = ("state_dim", "action_dim", "cameras", "tokens_per_camera", "feature_dim", "image_size")
+DATA_LAYOUT_KEYS = ("state_dim", "action_dim", "cameras", "tokens_per_camera", "feature_dim", "image_size",
+                    "num_objects")
 
 
 # ---------------------------------------------------------------------- data --------------
@@ -166,6 +167,19 @@ def data_layout(dataset, chunk_size: int, text_dim: int) -> dict[str, Any]:
     return layout
 
 
+def coordinate_layout(policy: str, layout: dict[str, Any]) -> dict[str, Any]:
+    """Object coordinates in the data go to policies that read them (config field num_objects) and are
+    ignored by the rest; a policy that reads them fails here when the data has none."""
+    from .policies.registry import policy_spec
+
+    reads = "num_objects" in {f.name for f in dataclasses.fields(policy_spec(policy).config_class)}
+    if reads and "num_objects" not in layout:
+        raise ConfigError(f"{policy} reads per-object pixel coordinates (observation.object_coords) but the data has "
+                          "none: collect it with `remembench collect ... --object-coords` (prism experiment and "
+                          "prism quickstart do so when a policy needs them)")
+    return layout if reads else {k: v for k, v in layout.items() if k != "num_objects"}
+
+
 def check_visual_inputs(layout: Mapping[str, Any], vision_encoder: str | None) -> None:
     """Cached features need a policy without a vision encoder; pixels need one. Fail before training."""
     if not layout.get("cameras"):
@@ -229,6 +243,7 @@ class Trainer:
         self.memory_steps, self.window, chunk, text_dim = resolve_window(cfg)
         self.dataset = dataset if dataset is not None else build_dataset(cfg, self.window, chunk, text_dim)
         layout = data_layout(self.dataset, chunk, text_dim)
+        layout = coordinate_layout(cfg.model.policy, layout)
         clash = [f"model.{k}={cfg.model.overrides[k]!r} but the dataset gives {v!r}"
                  for k, v in layout.items() if k in cfg.model.overrides
                  and _norm(cfg.model.overrides[k]) != _norm(v)]

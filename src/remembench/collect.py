@@ -62,7 +62,9 @@ except ImportError:  # pragma: no cover - non-POSIX
 PART_PATTERN = re.compile(r"^episode_(\d+)\.hdf5$")
 # Settings that decide what episode i contains: a resume must use the same ones.
 RESUME_KEYS = ("task", "variant", "seed", "camera_size", "render", "horizon", "noise",
-               "max_steps", "env_factory", "expert_factory")
+               "max_steps", "env_factory", "expert_factory", "object_coords")
+# what files written before a setting existed were collected with
+RESUME_DEFAULTS = {"object_coords": False}
 
 
 class CollectionError(RuntimeError):
@@ -96,6 +98,7 @@ class CollectConfig:
     render: bool = True
     horizon: int | None = None
     noise: float = 0.0
+    object_coords: bool = False  # also record obs/object_coords(_is_pad), for coordinate-memory baselines
     max_attempts: int = 20
     max_steps: int = 20_000
     compression: str | None = "lzf"
@@ -137,6 +140,8 @@ class CollectConfig:
 
     def env_options(self) -> dict[str, Any]:
         options: dict[str, Any] = {"camera_size": self.camera_size, "render": self.render}
+        if self.object_coords:
+            options["object_coords"] = True
         if self.horizon is not None:
             options["horizon"] = self.horizon
         return options
@@ -373,6 +378,7 @@ def _read_collection_settings(path: Path) -> tuple[dict, dict, dict[int, str]]:
 
 def _check_settings(found: dict, cfg: CollectConfig, where: Path) -> None:
     wanted = cfg.settings()
+    found = {**RESUME_DEFAULTS, **found}
     diff = {k: (found.get(k), wanted[k]) for k in wanted if found.get(k) != wanted[k]}
     if diff:
         detail = ", ".join(f"{k}: {a!r} there vs {b!r} now" for k, (a, b) in sorted(diff.items()))
@@ -613,6 +619,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-render", action="store_true", help="no images (low-dim observations only)")
     parser.add_argument("--horizon", type=int, default=None, help="override the task's episode length")
     parser.add_argument("--noise", type=float, default=0.0, help="expert action noise")
+    parser.add_argument("--object-coords", action="store_true",
+                        help="also record every object's agent-view pixel coordinates (privileged; for sam2act)")
     parser.add_argument("--max-attempts", type=int, default=20,
                         help="seeds tried per episode before giving up (default 20)")
     parser.add_argument("--compression", default="lzf", choices=("lzf", "gzip", "none"),
@@ -629,7 +637,8 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         out = collect(args.task, args.episodes, args.out, workers=args.workers, seed=args.seed,
                       variant=args.variant, camera_size=args.camera_size, render=not args.no_render,
-                      horizon=args.horizon, noise=args.noise, max_attempts=args.max_attempts,
+                      horizon=args.horizon, noise=args.noise, object_coords=args.object_coords,
+                      max_attempts=args.max_attempts,
                       compression=None if args.compression == "none" else args.compression,
                       env_factory=args.env_factory, expert_factory=args.expert_factory,
                       progress=not args.quiet)

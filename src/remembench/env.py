@@ -23,6 +23,7 @@ PROPRIO_KEYS = (
     "robot0_base_pos", "robot0_base_quat", "robot0_base_to_eef_pos", "robot0_base_to_eef_quat",
     "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos",
 )
+OBJECT_COORDS_KEY, OBJECT_COORDS_PAD_KEY = "object_coords", "object_coords_is_pad"
 INSTRUCTION_CHARSET = string.ascii_letters + string.digits + string.punctuation + " "
 
 
@@ -33,13 +34,18 @@ class EnvOptions:
     camera_size: int = 128
     render: bool = True
     horizon: int | None = None
+    # privileged "perfect detector" observations for coordinate-memory baselines (prism's sam2act):
+    # every task object's position projected into the agent view, (M, 2) in [0, 1], and which are
+    # out of view, (M,); objects in the order of info["privileged"]["objects"]. Off by default.
+    object_coords: bool = False
 
     def __post_init__(self):
         if isinstance(self.camera_size, bool) or not isinstance(self.camera_size, (int, np.integer)) \
                 or not 16 <= int(self.camera_size) <= 1024:
             raise ValueError(f"camera_size must be an int in [16, 1024], got {self.camera_size!r}")
-        if not isinstance(self.render, (bool, np.bool_)):
-            raise ValueError(f"render must be True or False, got {self.render!r}")
+        for name in ("render", "object_coords"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.horizon is not None and (isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer))
                                          or self.horizon < 1):
             raise ValueError(f"horizon must be a positive int or None, got {self.horizon!r}")
@@ -78,6 +84,10 @@ class RememEnv(gym.Env):
         for key in PROPRIO_KEYS:
             self._proprio_dims[key] = np.asarray(raw[key]).shape
             spaces[key] = gym.spaces.Box(-np.inf, np.inf, self._proprio_dims[key], np.float32)
+        if self.options.object_coords:
+            m = len(self.sim_env.objects)
+            spaces[OBJECT_COORDS_KEY] = gym.spaces.Box(0.0, 1.0, (m, 2), np.float32)
+            spaces[OBJECT_COORDS_PAD_KEY] = gym.spaces.MultiBinary(m)
         spaces["instruction"] = gym.spaces.Text(max_length=512, min_length=1, charset=INSTRUCTION_CHARSET)
         self.observation_space = gym.spaces.Dict(spaces)
         self._renderer = None
@@ -149,6 +159,9 @@ class RememEnv(gym.Env):
                 obs[k] = canonical_quat(obs[k])
         if self.options.render:
             obs.update(self.render_cameras())
+        if self.options.object_coords:
+            uv, visible = self.sim_env.object_coords(AGENTVIEW)
+            obs[OBJECT_COORDS_KEY], obs[OBJECT_COORDS_PAD_KEY] = uv, (~visible).astype(np.int8)
         obs["instruction"] = self.sim_env.spec.instruction
         return obs
 

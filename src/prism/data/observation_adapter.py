@@ -19,6 +19,7 @@ import torch
 from .features import IMAGE_SUFFIX
 
 ADAPTER_FILE = "observation_adapter.json"
+COORDS_KEY, COORDS_PAD_KEY = "object_coords", "object_coords_is_pad"  # env observation keys (remembench)
 
 
 def concat_state(values: Mapping[str, np.ndarray], keys: Sequence[str], n: int) -> np.ndarray:
@@ -45,6 +46,8 @@ class ObservationAdapter:
     # checked on first use so a MiniLM-trained policy is never fed hashed embeddings
     text_encoder: str | None = None
     text_dim: int | None = None
+    # the policy reads privileged object coordinates: the env must be made with object_coords=True
+    object_coords: bool = False
     _encoder: Any = field(default=None, repr=False, compare=False)
     _text_checked: bool = field(default=False, repr=False, compare=False)
 
@@ -111,7 +114,12 @@ class ObservationAdapter:
         self.check_text_encoder()
         batch, b = self._batched(obs)
         needed = list(self.state_keys) + [c + IMAGE_SUFFIX for c in self.cameras]
+        if self.object_coords:
+            needed += [COORDS_KEY, COORDS_PAD_KEY]
         missing = [k for k in needed if k not in batch]
+        if self.object_coords and COORDS_KEY in missing:
+            raise KeyError(f"observation lacks '{COORDS_KEY}': the policy reads object coordinates; make the env "
+                           "with object_coords=True (the evaluator does so from the checkpoint)")
         if missing:
             raise KeyError(f"observation lacks {missing} (the policy was trained on state keys {self.state_keys} "
                            f"and cameras {self.cameras}); it has {sorted(batch)}. Make the env render these "
@@ -130,6 +138,9 @@ class ObservationAdapter:
                 if self.feature_dtype == "float16":
                     feats = feats.half().float()
                 out[f"observation.features.{cam}"] = feats
+        if self.object_coords:
+            out["observation.object_coords"] = torch.from_numpy(np.asarray(batch[COORDS_KEY], np.float32))
+            out["observation.object_coords_is_pad"] = torch.from_numpy(np.asarray(batch[COORDS_PAD_KEY]).astype(bool))
         instr = batch.get(self.instruction_key)
         if instr is None:
             out["task"] = [""] * b
@@ -147,7 +158,8 @@ class ObservationAdapter:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "ObservationAdapter":
-        known = {"state_keys", "cameras", "encoder_id", "feature_dtype", "instruction_key", "text_encoder", "text_dim"}
+        known = {"state_keys", "cameras", "encoder_id", "feature_dtype", "instruction_key", "text_encoder", "text_dim",
+                 "object_coords"}
         unknown = sorted(set(data) - known)
         if unknown or "state_keys" not in data or "cameras" not in data:
             raise ValueError(f"observation adapter settings: unknown keys {unknown}, need state_keys and cameras; "

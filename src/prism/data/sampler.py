@@ -55,11 +55,16 @@ def _positive_int(name: str, value: Any) -> int:
     return int(value)
 
 
+# privileged per-object pixel coordinates (``remembench collect --object-coords``): batch keys of their
+# own (observation.object_coords), never part of observation.state
+COORDS_OBS_KEY, COORDS_PAD_OBS_KEY = "object_coords", "object_coords_is_pad"
+
+
 def default_state_keys(demo_file, demo: str) -> list[str]:
-    """Every non-image obs key holding one value vector per step, sorted."""
+    """Every non-image obs key holding one value vector per step, sorted (object coordinates excepted)."""
     keys = []
     for k in demo_file.obs_keys:
-        if k.endswith(IMAGE_SUFFIX):
+        if k.endswith(IMAGE_SUFFIX) or k in (COORDS_OBS_KEY, COORDS_PAD_OBS_KEY):
             continue
         row = np.asarray(demo_file.obs(demo, k, slice(0, 1)))
         if row.ndim <= 2 and np.issubdtype(row.dtype, np.number):
@@ -187,7 +192,8 @@ class HistoryDataset(Dataset):
 
     # ------------------------------------------------------------------------ loading --
     def _load_lowdim(self, f) -> None:
-        states, actions, lengths = [], [], []
+        states, actions, lengths, coords, coords_pad = [], [], [], [], []
+        with_coords = COORDS_OBS_KEY in f.obs_keys
         for d in self.demo_keys:
             a = np.asarray(f.actions(d), dtype=np.float32)
             if a.ndim != 2:
@@ -201,6 +207,18 @@ class HistoryDataset(Dataset):
                 if len(v) != n:
                     raise ValueError(f"{self.path}: {d}/obs/{k} has {len(v)} rows but {d}/actions has {n}")
             states.append(concat_state(values, self.state_keys, n))
+            if with_coords:
+                c = np.asarray(f.obs(d, COORDS_OBS_KEY), dtype=np.float32)
+                if c.ndim != 3 or c.shape[0] != n or c.shape[2] != 2:
+                    raise ValueError(f"{self.path}: {d}/obs/{COORDS_OBS_KEY} has shape {c.shape}, expected "
+                                     f"({n}, num_objects, 2)")
+                if coords and c.shape[1] != coords[0].shape[1]:
+                    raise ValueError(f"{self.path}: {d} has {c.shape[1]} objects' coordinates, "
+                                     f"{self.demo_keys[0]} has {coords[0].shape[1]}")
+                pad = (np.asarray(f.obs(d, COORDS_PAD_OBS_KEY)).astype(bool) if COORDS_PAD_OBS_KEY in f.obs_keys
+                       else np.zeros(c.shape[:2], bool))
+                coords.append(c)
+                coords_pad.append(pad.reshape(c.shape[:2]))
             actions.append(a)
             lengths.append(n)
             if n == 0:
@@ -211,6 +229,9 @@ class HistoryDataset(Dataset):
         self._actions = np.concatenate(actions)
         self.state_dim = int(self._state.shape[1])
         self.action_dim = int(self._actions.shape[1])
+        self._coords = np.concatenate(coords) if with_coords else None
+        self._coords_pad = np.concatenate(coords_pad) if with_coords else None
+        self.num_objects = int(self._coords.shape[1]) if with_coords else None
 
     def _load_resident(self) -> dict[tuple[int, str], np.ndarray]:
         out = {}
@@ -307,6 +328,13 @@ class HistoryDataset(Dataset):
             "observation.previous_action_is_pad": torch.tensor(previous_pad),
             "task": self._task_embeddings[int(self._demo_task[d])].clone(),
         }
+        if self._coords is not None:  # padding steps: zeros, every object marked missing
+            coords = np.zeros((T, self.num_objects, 2), np.float32)
+            coords[pads:] = self._coords[off + real]
+            coords_pad = np.ones((T, self.num_objects), bool)
+            coords_pad[pads:] = self._coords_pad[off + real]
+            item["observation.object_coords"] = torch.from_numpy(coords)
+            item["observation.object_coords_is_pad"] = torch.from_numpy(coords_pad)
         rows = slice(int(real[0]), t + 1, s)
         for cam in self.cameras:
             frames = self._frames(d, cam, rows)
@@ -345,13 +373,16 @@ class HistoryDataset(Dataset):
             out.update(tokens_per_camera=self.tokens_per_camera, feature_dim=self.feature_dim)
         elif self.image_size is not None:
             out["image_size"] = self.image_size
+        if self.num_objects is not None:
+            out["num_objects"] = self.num_objects
         return out
 
     def observation_adapter(self) -> ObservationAdapter:
         """The adapter that turns live env observations into this dataset's per-step inputs."""
         return ObservationAdapter(state_keys=list(self.state_keys), cameras=list(self.cameras),
                                   encoder_id=self.encoder_id if self.cameras else None,
-                                  text_encoder=self.text_encoder, text_dim=self.text_dim)
+                                  text_encoder=self.text_encoder, text_dim=self.text_dim,
+                                  object_coords=self.num_objects is not None)
 
     def __repr__(self) -> str:
         return (f"HistoryDataset({self.path.name}: {len(self.demo_keys)} demos, {len(self)} windows, "

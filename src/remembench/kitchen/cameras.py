@@ -33,3 +33,21 @@ def add_agentview_camera(worldbody: ET.Element, base_body: str = "mobilebase0_ba
                           xyaxes=look_at_xyaxes(eye, target), fovy=f"{fovy:.3g}")
             return
     raise ValueError(f"cannot mount {AGENTVIEW}: body {base_body!r} not in the model")
+
+
+def project_points(sim, camera: str, points, aspect: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) -> normalised pixel coordinates (N, 2) in ``camera``'s image (u right, v down,
+    both in [0, 1] inside the picture) and a visibility mask (N,): in front of the camera and inside the
+    frame. Occlusion is not checked (a drawer's contents count as visible). ``aspect``: width / height."""
+    cam = sim.model.camera_name2id(camera)
+    pos = np.asarray(sim.data.cam_xpos[cam], float)
+    rot = np.asarray(sim.data.cam_xmat[cam], float).reshape(3, 3)  # columns: camera x (right), y (up), z (back)
+    p = (np.asarray(points, float).reshape(-1, 3) - pos) @ rot
+    depth = -p[:, 2]
+    half = np.tan(np.deg2rad(float(sim.model.cam_fovy[cam])) / 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = 0.5 + p[:, 0] / np.where(depth > 0, depth, np.nan) / (2 * half * aspect)
+        v = 0.5 - p[:, 1] / np.where(depth > 0, depth, np.nan) / (2 * half)
+    uv = np.stack([u, v], axis=1)
+    visible = (depth > 0) & np.all((uv >= 0) & (uv <= 1), axis=1)
+    return np.where(visible[:, None], uv, 0.0).astype(np.float32), visible

@@ -28,7 +28,7 @@ from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
 from robosuite.models.arenas import EmptyArena
 from robosuite.models.tasks import ManipulationTask
 
-from remembench.kitchen.cameras import add_agentview_camera
+from remembench.kitchen.cameras import add_agentview_camera, project_points
 from remembench.kitchen.fixtures import Fixture
 from remembench.kitchen.objects import ObjectKind, lying_quat, make_object
 from remembench.kitchen.rendering import lowpoly_robot_xml
@@ -259,6 +259,11 @@ class KitchenTaskEnv(ManipulationEnv):
     def privileged(self) -> dict:
         poses = {n: np.concatenate([self.object_pos(n), self.object_quat(n)]) for n in self.objects}
         return {"objects": poses, "fixtures": self.fixture_states()}
+
+    def object_coords(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        """Every object's centre in ``camera``'s image: (M, 2) normalised pixel coordinates and (M,) visible."""
+        points = np.stack([self.object_pos(n) for n in self.objects]) if self.objects else np.zeros((0, 3))
+        return project_points(self.sim, camera, points)
 
     def gripper_holding(self, name: str) -> bool:
         gripper = self.robots[0].gripper["right"]
