@@ -19,12 +19,10 @@ def configs_dir() -> Path:
 
 
 def needs_object_coords(policies) -> bool:
-    """Whether any of these policies reads per-object pixel coordinates (its config has num_objects)."""
-    import dataclasses
+    """Whether any of these policies reads per-object pixel coordinates (then the data must have them)."""
+    from .policies.registry import reads_object_coords
 
-    from .policies.registry import policy_spec
-
-    return any("num_objects" in {f.name for f in dataclasses.fields(policy_spec(p).config_class)} for p in policies)
+    return any(reads_object_coords(p) for p in policies)
 
 
 def prepare_data(task: str, variant: str, episodes: int, out_dir: Path, *, workers: int = 2, seed: int = 0,

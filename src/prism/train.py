@@ -170,9 +170,9 @@ def data_layout(dataset, chunk_size: int, text_dim: int) -> dict[str, Any]:
 def coordinate_layout(policy: str, layout: dict[str, Any]) -> dict[str, Any]:
     """Object coordinates in the data go to policies that read them (config field num_objects) and are
     ignored by the rest; a policy that reads them fails here when the data has none."""
-    from .policies.registry import policy_spec
+    from .policies.registry import reads_object_coords
 
-    reads = "num_objects" in {f.name for f in dataclasses.fields(policy_spec(policy).config_class)}
+    reads = reads_object_coords(policy)
     if reads and "num_objects" not in layout:
         raise ConfigError(f"{policy} reads per-object pixel coordinates (observation.object_coords) but the data has "
                           "none: collect it with `remembench collect ... --object-coords` (prism experiment and "

@@ -68,6 +68,12 @@ def policy_spec(name: str) -> PolicySpec:
     return _REGISTRY[name]
 
 
+def reads_object_coords(name: str) -> bool:
+    """Whether the policy reads per-object pixel coordinates (observation.object_coords): its config
+    has ``num_objects``, which the data then determines."""
+    return "num_objects" in config_fields(policy_spec(name).config_class)
+
+
 def make_config(name: str, **overrides: Any) -> PolicyConfig:
     spec = policy_spec(name)
     allowed = config_fields(spec.config_class)
