@@ -48,3 +48,17 @@ def test_lite_certificate_passes(task):
     assert cert["expert_success"] >= 0.95, cert
     assert abs(cert["memoryless_success"] - cert["chance"]) <= 0.1 + 0.1, cert  # 40 episodes: allow sampling noise
     assert not cert["decision_obs_informative"], cert["decision_probe"]
+
+
+def test_probe_handles_thousands_of_samples_without_an_n_by_n_by_d_array():
+    """Full variants' long waits give thousands of decision samples: distances must stay (N, N)."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2000, 2000)).astype(np.float32)  # an (N, N, D) float32 difference array: 32 GB
+    y = np.arange(2000) % 2
+    acc = loo_1nn_balanced_accuracy(x, y, rng)
+    assert 0.4 < acc < 0.6  # noise: chance
+    small, labels = x[:40, :5], y[:40]
+    direct = ((small[:, None, :].astype(np.float64) - small[None]) ** 2).sum(-1)
+    np.fill_diagonal(direct, np.inf)
+    expected = np.mean([np.mean(labels[direct.argmin(1)][labels == c] == c) for c in (0, 1)])
+    assert loo_1nn_balanced_accuracy(small, labels, rng) == expected

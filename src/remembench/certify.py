@@ -56,7 +56,10 @@ def _features(images: dict, obs: dict, rng: np.random.Generator | None = None) -
 
 def loo_1nn_balanced_accuracy(x: np.ndarray, y: np.ndarray, rng: np.random.Generator) -> float:
     """Leave-one-out 1-NN, ties broken at random, scored as mean per-class recall."""
-    d = ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1)
+    # squared distances through the Gram matrix: (N, N) memory, not (N, N, D) (long waits give thousands of samples)
+    x = np.asarray(x, dtype=np.float64)
+    sq = (x * x).sum(1)
+    d = np.maximum(sq[:, None] + sq[None, :] - 2.0 * (x @ x.T), 0.0)
     np.fill_diagonal(d, np.inf)
     pred = np.empty(len(y), dtype=int)
     for i in range(len(y)):
