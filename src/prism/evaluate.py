@@ -12,6 +12,7 @@ post-attention gate value per step (PNG). Evaluation seeds never overlap collect
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from dataclasses import dataclass
@@ -107,7 +108,7 @@ def evaluate_checkpoint(ckpt: Checkpoint, cfg: RolloutConfig, device: str = "cpu
     import torch
 
     torch.set_num_threads(threads)
-    cfg.env_kwargs = {**ckpt.env_options(), **cfg.env_kwargs}
+    cfg = dataclasses.replace(cfg, env_kwargs={**ckpt.env_options(), **cfg.env_kwargs})
     agent = PolicyAgent(ckpt.policy, ckpt.adapter, memory_stride=ckpt.memory_stride, device=device)
     return run_rollouts(agent, cfg, progress=progress)
 

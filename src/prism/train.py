@@ -175,8 +175,8 @@ def coordinate_layout(policy: str, layout: dict[str, Any]) -> dict[str, Any]:
     reads = reads_object_coords(policy)
     if reads and "num_objects" not in layout:
         raise ConfigError(f"{policy} reads per-object pixel coordinates (observation.object_coords) but the data has "
-                          "none: collect it with `remembench collect ... --object-coords` (prism experiment and "
-                          "prism quickstart do so when a policy needs them)")
+                          "none: collect it with `remembench collect ... --object-coords` (prism experiment does so "
+                          "when a policy in the grid needs them)")
     return layout if reads else {k: v for k, v in layout.items() if k != "num_objects"}
 
 

@@ -45,7 +45,7 @@ import torch
 from torch.utils.data import Dataset
 
 from .features import IMAGE_SUFFIX, FeatureCache, open_demo_file, dataset_cameras, open_feature_cache
-from .observation_adapter import ObservationAdapter, concat_state
+from .observation_adapter import COORDS_KEY, COORDS_PAD_KEY, ObservationAdapter, concat_state
 from .stats import compute_stats, save_stats
 
 
@@ -55,16 +55,12 @@ def _positive_int(name: str, value: Any) -> int:
     return int(value)
 
 
-# privileged per-object pixel coordinates (``remembench collect --object-coords``): batch keys of their
-# own (observation.object_coords), never part of observation.state
-COORDS_OBS_KEY, COORDS_PAD_OBS_KEY = "object_coords", "object_coords_is_pad"
-
-
 def default_state_keys(demo_file, demo: str) -> list[str]:
-    """Every non-image obs key holding one value vector per step, sorted (object coordinates excepted)."""
+    """Every non-image obs key holding one value vector per step, sorted. Privileged object coordinates
+    (``remembench collect --object-coords``) are batch keys of their own, never part of the state."""
     keys = []
     for k in demo_file.obs_keys:
-        if k.endswith(IMAGE_SUFFIX) or k in (COORDS_OBS_KEY, COORDS_PAD_OBS_KEY):
+        if k.endswith(IMAGE_SUFFIX) or k in (COORDS_KEY, COORDS_PAD_KEY):
             continue
         row = np.asarray(demo_file.obs(demo, k, slice(0, 1)))
         if row.ndim <= 2 and np.issubdtype(row.dtype, np.number):
@@ -193,7 +189,7 @@ class HistoryDataset(Dataset):
     # ------------------------------------------------------------------------ loading --
     def _load_lowdim(self, f) -> None:
         states, actions, lengths, coords, coords_pad = [], [], [], [], []
-        with_coords = COORDS_OBS_KEY in f.obs_keys
+        with_coords = COORDS_KEY in f.obs_keys
         for d in self.demo_keys:
             a = np.asarray(f.actions(d), dtype=np.float32)
             if a.ndim != 2:
@@ -208,14 +204,14 @@ class HistoryDataset(Dataset):
                     raise ValueError(f"{self.path}: {d}/obs/{k} has {len(v)} rows but {d}/actions has {n}")
             states.append(concat_state(values, self.state_keys, n))
             if with_coords:
-                c = np.asarray(f.obs(d, COORDS_OBS_KEY), dtype=np.float32)
+                c = np.asarray(f.obs(d, COORDS_KEY), dtype=np.float32)
                 if c.ndim != 3 or c.shape[0] != n or c.shape[2] != 2:
-                    raise ValueError(f"{self.path}: {d}/obs/{COORDS_OBS_KEY} has shape {c.shape}, expected "
+                    raise ValueError(f"{self.path}: {d}/obs/{COORDS_KEY} has shape {c.shape}, expected "
                                      f"({n}, num_objects, 2)")
                 if coords and c.shape[1] != coords[0].shape[1]:
                     raise ValueError(f"{self.path}: {d} has {c.shape[1]} objects' coordinates, "
                                      f"{self.demo_keys[0]} has {coords[0].shape[1]}")
-                pad = (np.asarray(f.obs(d, COORDS_PAD_OBS_KEY)).astype(bool) if COORDS_PAD_OBS_KEY in f.obs_keys
+                pad = (np.asarray(f.obs(d, COORDS_PAD_KEY)).astype(bool) if COORDS_PAD_KEY in f.obs_keys
                        else np.zeros(c.shape[:2], bool))
                 coords.append(c)
                 coords_pad.append(pad.reshape(c.shape[:2]))

@@ -45,9 +45,10 @@ def project_points(sim, camera: str, points, aspect: float = 1.0) -> tuple[np.nd
     p = (np.asarray(points, float).reshape(-1, 3) - pos) @ rot
     depth = -p[:, 2]
     half = np.tan(np.deg2rad(float(sim.model.cam_fovy[cam])) / 2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = 0.5 + p[:, 0] / np.where(depth > 0, depth, np.nan) / (2 * half * aspect)
-        v = 0.5 - p[:, 1] / np.where(depth > 0, depth, np.nan) / (2 * half)
+    ahead = np.where(depth > 0, depth, np.nan)  # points behind the camera give NaN, then count as not visible
+    with np.errstate(invalid="ignore"):
+        u = 0.5 + p[:, 0] / ahead / (2 * half * aspect)
+        v = 0.5 - p[:, 1] / ahead / (2 * half)
     uv = np.stack([u, v], axis=1)
     visible = (depth > 0) & np.all((uv >= 0) & (uv <= 1), axis=1)
     return np.where(visible[:, None], uv, 0.0).astype(np.float32), visible

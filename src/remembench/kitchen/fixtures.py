@@ -560,7 +560,7 @@ class Microwave(_DoorBox):
         mjcf.box(root, f"{self.name}_panel", (-d / 2 + 0.01, by, h / 2), (0.01, self.panel / 2 - 0.001, h / 2 - t), DARK_RGBA)
         # the button: a square cap on the panel face that slides in (+x); the box is its parent, so MuJoCo
         # skips their contacts and the cap can sink into the panel
-        hx = 0.006 + self.button_reach / 2  # half-length of the cap out of the panel face
+        hx = self.button_half_length
         btn = mjcf.body(root, f"{self.name}_button", pos=(-d / 2 - hx, by, h * 0.35))
         mjcf.inertial(btn, 0.02, (hx, 0.015, 0.015))
         mjcf.joint(btn, f"{self.name}_button_joint", "slide", (1, 0, 0), (0.0, self.button_travel), damping=0.5,
@@ -593,10 +593,15 @@ class Microwave(_DoorBox):
     def button_pos(self, sim) -> np.ndarray:
         return np.array(sim.data.get_body_xpos(f"{self.name}_button"))
 
+    @property
+    def button_half_length(self) -> float:
+        """Half-length of the button cap along the press direction (it stands out of the panel face)."""
+        return 0.006 + self.button_reach / 2
+
     def button_front(self, sim) -> np.ndarray:
         """World centre of the button cap's front face, and the direction a press pushes it (box +x)."""
         push = np.array(sim.data.get_body_xmat(f"{self.name}_button")).reshape(3, 3)[:, 0]
-        return self.button_pos(sim) - (0.006 + self.button_reach / 2) * push, push
+        return self.button_pos(sim) - self.button_half_length * push, push
 
     def latched(self, sim) -> bool:
         """The latch holds the door shut (the door spring's reference is the closed angle)."""
