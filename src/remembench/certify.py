@@ -3,12 +3,18 @@
 A task is certified when
   * the expert succeeds on >= 95% of seeded episodes,
   * the memoryless expert (the same state machine, guessing its memory field at decision
-    steps) succeeds within 0.1 of chance (1/K for K values of the memory variable), and
+    steps) succeeds within 0.1 of chance (1/K for K values of the memory variable); where the
+    episodes are too few to resolve 0.1, within two binomial standard errors instead (the
+    probe's threshold below uses the same margin), and
   * decision-step observations carry no information on the memory variable. Decision steps
     are probed up to the moment the expert acts on its memory (after that the observation shows
-    the decision, not the memory). A leave-one-out
+    the decision, not the memory). A leave-one-episode-out
     1-nearest-neighbour classifier on both cameras (downsampled) + proprio, trained on
     class-balanced decision-step samples, does no better than chance plus a binomial margin.
+    Neighbours from the sample's own episode are excluded: where the memory class changes
+    within an episode (elapsed-time buckets), the nearest frame of the same episode is simply
+    the next sampled step, which shares its bucket whatever the frames show; the question is
+    whether the observation tells the class in an episode the classifier has not seen.
     Paired episodes (same seed, different memory values) also report the mean pixel
     difference of their first decision-step frames.
 """
@@ -34,7 +40,13 @@ PROBE_EVERY = 4  # sample every 4th decision step for the probe
 # and sub-pixel jitter of a resting arm (physics, not task information) drown in it; an arm or an
 # object a few millimetres elsewhere does not.
 PROPRIO_NOISE = 5e-3
+PROBE_METHOD = "leave-one-episode-out 1-NN"
 PIXEL_NOISE = 0.02
+
+
+def memoryless_tolerance(chance: float, episodes: int) -> float:
+    """0.1, or two binomial standard errors of a success rate at ``chance`` over ``episodes`` if larger."""
+    return float(max(MEMORYLESS_TOLERANCE, 2 * np.sqrt(chance * (1 - chance) / episodes)))
 
 
 def _features(images: dict, obs: dict, rng: np.random.Generator | None = None) -> np.ndarray:
@@ -54,16 +66,29 @@ def _features(images: dict, obs: dict, rng: np.random.Generator | None = None) -
     return np.concatenate(parts).astype(np.float32)
 
 
-def loo_1nn_balanced_accuracy(x: np.ndarray, y: np.ndarray, rng: np.random.Generator) -> float:
-    """Leave-one-out 1-NN, ties broken at random, scored as mean per-class recall."""
+def loo_1nn_balanced_accuracy(x: np.ndarray, y: np.ndarray, rng: np.random.Generator,
+                              groups: np.ndarray | None = None) -> float:
+    """Leave-one-out 1-NN, ties broken at random, scored as mean per-class recall.
+
+    With ``groups`` (an episode id per sample), a sample's neighbours come from other groups only
+    (leave-one-group-out); a sample with no other group to compare against is guessed at random.
+    """
     # squared distances through the Gram matrix: (N, N) memory, not (N, N, D) (long waits give thousands of samples)
     x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y)
     sq = (x * x).sum(1)
     d = np.maximum(sq[:, None] + sq[None, :] - 2.0 * (x @ x.T), 0.0)
-    np.fill_diagonal(d, np.inf)
+    if groups is None:
+        np.fill_diagonal(d, np.inf)
+    else:
+        groups = np.asarray(groups)
+        if groups.shape != y.shape:
+            raise ValueError(f"groups must give one id per sample: {groups.shape} vs {y.shape}")
+        d[groups[:, None] == groups[None, :]] = np.inf
     pred = np.empty(len(y), dtype=int)
     for i in range(len(y)):
-        best = np.flatnonzero(d[i] <= d[i].min() + 1e-9)
+        row = d[i]
+        best = np.flatnonzero(row <= row.min() + 1e-9) if np.isfinite(row.min()) else np.flatnonzero(np.arange(len(y)) != i)
         pred[i] = y[rng.choice(best)]
     return float(np.mean([np.mean(pred[y == c] == c) for c in np.unique(y)]))
 
@@ -91,7 +116,7 @@ def decision_probe(task: str, variant: str, episodes: int, seed: int = 10_000, c
         # probed on its own, since contexts look different by design (vegetable in hand vs in the pan)
         mc = info["memory_class"]
         context, cls = (mc if isinstance(mc, tuple) else (0, mc))
-        samples[(int(context), int(cls))].append(_features(images, obs, noise_rng))
+        samples[(int(context), int(cls))].append((_features(images, obs, noise_rng), state["episode"]))
 
     noise_rng = np.random.default_rng(seed + 1)
     pixel_diffs = []
@@ -99,7 +124,7 @@ def decision_probe(task: str, variant: str, episodes: int, seed: int = 10_000, c
     for p in range(pairs):
         firsts = []
         for c in range(k):
-            state = {"n": 0, "first": None}
+            state = {"n": 0, "first": None, "episode": p * k + c}
             run_expert_episode(env, seed=seed + p, memory_class=c, on_decision=on_decision)
             if state["first"] is not None:
                 firsts.append(state["first"])
@@ -128,17 +153,19 @@ def _probe_context(samples: dict, rng: np.random.Generator) -> dict:
         return {"informative": False, "samples_per_class": counts, "accuracy": None, "threshold": None,
                 "note": "fewer than two memory classes reached decision steps"}
     n = min(len(samples[c]) for c in present)
-    xs, ys = [], []
+    xs, ys, groups = [], [], []
     for c in present:
         idx = rng.choice(len(samples[c]), size=n, replace=False)
-        xs += [samples[c][i] for i in idx]
+        xs += [samples[c][i][0] for i in idx]
+        groups += [samples[c][i][1] for i in idx]
         ys += [c] * n
     x, y = np.stack(xs), np.array(ys)
-    acc = loo_1nn_balanced_accuracy(x, y, rng)
+    acc = loo_1nn_balanced_accuracy(x, y, rng, groups=np.array(groups))
     chance = 1.0 / len(present)
     threshold = chance + max(0.1, 2 * np.sqrt(chance * (1 - chance) / len(y)))
     return {"informative": bool(acc > threshold), "accuracy": acc, "threshold": float(threshold),
-            "samples_per_class": counts, "balanced_samples": int(len(y))}
+            "samples_per_class": counts, "balanced_samples": int(len(y)), "episodes": int(len(set(groups))),
+            "method": PROBE_METHOD}
 
 
 def certify(task: str, variant: str = "lite", episodes: int = 50, seed: int = 0, probe_episodes: int | None = None,
@@ -165,11 +192,12 @@ def certify(task: str, variant: str = "lite", episodes: int = 50, seed: int = 0,
         "task": task, "variant": variant, "episodes": episodes,
         "expert_success": expert, "memoryless_success": memoryless, "chance": chance,
         "decision_obs_informative": probe["informative"],
-        "passed": bool(expert >= EXPERT_TARGET and abs(memoryless - chance) <= MEMORYLESS_TOLERANCE
+        "memoryless_tolerance": memoryless_tolerance(chance, episodes),
+        "passed": bool(expert >= EXPERT_TARGET and abs(memoryless - chance) <= memoryless_tolerance(chance, episodes)
                        and not probe["informative"]),
         "expert_mean_steps": float(np.mean([r.steps for r in results["expert"]])),
         "expert_mean_seconds": float(np.mean([r.seconds for r in results["expert"]])),
-        "decision_probe": probe, "seed": seed, "wall_seconds": time.perf_counter() - t0,
+        "decision_probe": probe, "probe_method": PROBE_METHOD, "seed": seed, "wall_seconds": time.perf_counter() - t0,
     }
     return cert
 
@@ -180,19 +208,47 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=50, help="episodes for expert and memoryless expert each")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed")
     parser.add_argument("--probe-episodes", type=int, default=None, help="episodes for the decision-observation probe")
-    parser.add_argument("--json", type=Path, default=None, help="write the certificate(s) here")
+    parser.add_argument("--json", type=Path, default=None,
+                        help="write the certificate(s) here (rewritten after every task, so an interrupted 'all' keeps "
+                             "what it finished)")
+    parser.add_argument("--resume", action="store_true",
+                        help="with --json: keep the certificates already in the file that were made with the same "
+                             "variant, episodes, seed and probe, and certify only the rest")
+
+
+def _same_run(cert: dict, args) -> bool:
+    return (cert.get("variant") == args.variant and cert.get("episodes") == args.episodes
+            and cert.get("seed") == args.seed and cert.get("probe_episodes") == args.probe_episodes
+            and cert.get("probe_method") == PROBE_METHOD)
+
+
+def _load_finished(path: Path | None, args) -> dict[str, dict]:
+    if path is None or not path.exists():
+        return {}
+    try:
+        old = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--resume: {path} is not valid JSON ({e}); move it away or drop --resume") from None
+    old = old if isinstance(old, list) else [old]
+    return {c["task"]: c for c in old if isinstance(c, dict) and "task" in c and _same_run(c, args)}
 
 
 def run(args) -> int:
     from remembench.registry import available_tasks
 
     tasks = available_tasks() if args.task == "all" else [args.task]
+    finished = _load_finished(args.json, args) if args.resume else {}
     certs = []
     for task in tasks:
-        cert = certify(task, args.variant, args.episodes, args.seed, args.probe_episodes, progress=True)
+        if task in finished:
+            cert = finished[task]
+            print(f"{task}-{args.variant}: kept the finished certificate in {args.json}", flush=True)
+        else:
+            cert = certify(task, args.variant, args.episodes, args.seed, args.probe_episodes, progress=True)
+            cert["probe_episodes"] = args.probe_episodes
         certs.append(cert)
         print(json.dumps({k: v for k, v in cert.items() if k != "decision_probe"}, indent=None), flush=True)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(certs[0] if len(certs) == 1 else certs, indent=2))
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(certs[0] if len(tasks) == 1 else certs, indent=2))
     return 0 if all(c["passed"] for c in certs) else 1

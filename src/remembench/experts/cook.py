@@ -113,7 +113,7 @@ class CookMeatAndVegetableExpert(CookMeatExpert):
         env = self.env
         phase, _ = env._phase()
         if phase == "add":
-            delays, after, key = env.ADD_DELAYS[env.variant], env.ADD_DECISION_AFTER_S, "on"
+            delays, after, key = env.ADD_DELAYS[env.variant], env.ADD_DECISION_AFTER_S[env.variant], "on"
             target = env.spec.params["add_delay_s"] * CONTROL_FREQ
         else:
             delays, after, key = env.OFF_DELAYS[env.variant], env.OFF_DECISION_AFTER_S, "added"

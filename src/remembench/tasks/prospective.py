@@ -148,7 +148,9 @@ class CookMeatAndVegetable(CookingTaskEnv):
     OFF_DELAYS = {"lite": (4.0, 5.5), "full": (8.0, 14.0)}
     # the vegetable waits beside the pan's burner, on the counter toward the robot or further out
     VEG_SPOTS = {"lite": ((0.47, 0.30), (0.60, 0.33)), "full": ((0.47, 0.34), (0.62, 0.38))}
-    ADD_DECISION_AFTER_S = 6.0  # vegetable picked and held still over the pan by then
+    # vegetable picked and held still over the pan by then: the hold starts by ~6.4 s (full, seeds 0-5) and the
+    # arm's posture settles for ~1 s after it, a transient that would date the first decision frames
+    ADD_DECISION_AFTER_S = {"lite": 6.0, "full": 8.0}
     OFF_DECISION_AFTER_S = 3.0  # arm back beside the knob by then
 
     def build_scene(self):
@@ -228,7 +230,7 @@ class CookMeatAndVegetable(CookingTaskEnv):
     def decision_step(self):
         phase, e = self._phase()
         if phase == "add":
-            return e >= self.ADD_DECISION_AFTER_S * CONTROL_FREQ
+            return e >= self.ADD_DECISION_AFTER_S[self.variant] * CONTROL_FREQ
         if phase == "off":
             return e >= self.OFF_DECISION_AFTER_S * CONTROL_FREQ
         return False
