@@ -142,3 +142,22 @@ def test_expert_opens_the_latched_microwave_with_its_button():
     assert pressed_at is not None, "the button never went in"
     assert not mw.latched(se.sim) and mw.door_angle(se.sim, 0) > 1.45, "the door did not swing open"
     assert np.abs(se.base_offset()).max() < 0.02  # and the base is back at its work pose
+
+
+def test_vegetable_decision_steps_start_after_the_arm_has_settled():
+    """CookMeatAndVegetable-full's first timer is probed while the vegetable is held over the pan: its decision
+    steps start once the arm has stopped moving, so the hold's settling transient cannot date them."""
+    env = cached_env("CookMeatAndVegetable", "full")
+    se = env.unwrapped.sim_env
+    joint_vel = se.robots[0]._ref_joint_vel_indexes
+    seen = []
+
+    def on_decision(e, obs, info):
+        context, _ = info["memory_class"]
+        if context == 0:
+            seen.append((se._phase()[1], float(np.abs(se.sim.data.qvel[joint_vel]).max())))
+
+    res = run_expert_episode(env, seed=4, memory_class=0, on_decision=on_decision)
+    assert res.success and seen
+    assert seen[0][0] >= se.ADD_DECISION_AFTER_S["full"] * 20
+    assert max(v for _, v in seen) < 2e-3, seen[:5]
