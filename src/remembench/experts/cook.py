@@ -8,10 +8,9 @@ from remembench.experts.base import Expert
 from remembench.experts.skills import GRIPPER_CLOSED
 from remembench.tasks.base import CONTROL_FREQ
 from remembench.tasks.layout import TOP_Z
-from remembench.tasks.prospective import DECISION_AFTER_S
 
-PUSH_LEAD_STEPS = 6
-ADD_LEAD_STEPS = 4  # lowering the vegetable into the pan and letting go takes about this long  # the off-push takes about this many steps from the waiting pose until the flame goes out
+PUSH_LEAD_STEPS = 6  # the off-push takes about this many steps from the waiting pose until the flame goes out
+ADD_LEAD_STEPS = 4  # lowering the vegetable into the pan and letting go takes about this long
 
 
 class CookMeatExpert(Expert):
@@ -55,15 +54,16 @@ class CookMeatExpert(Expert):
         yield from sk.move(push_to + [0, 0, 0.07], tol=0.02)
 
     def guess(self):
-        """Guess when the flame came on. Made once, at the first decision step (elapsed = DECISION_AFTER_S): the guessed
-        elapsed time is drawn so that the resulting switch-off time is uniform over every duration's window."""
+        """Guess when the flame came on. Made once, at the first decision step: the guess is placed so that the
+        switch-off falls at a time drawn uniformly over every duration's window, whatever the stated duration (the
+        true elapsed time only anchors that draw: a first decision reached late must not shift it)."""
         if self.guessed:
             return self.memory
         env = self.env
         lo = min(env.durations) * CONTROL_FREQ - env.tol_steps
         hi = max(env.durations) * CONTROL_FREQ + env.tol_steps
         target = env.spec.params["duration_s"] * CONTROL_FREQ
-        guessed_elapsed = DECISION_AFTER_S * CONTROL_FREQ + target - self.rng.uniform(lo, hi)
+        guessed_elapsed = env.elapsed_steps(env.spec.params["burner"]) + target - self.rng.uniform(lo, hi)
         return env.t - guessed_elapsed
 
 
@@ -111,14 +111,14 @@ class CookMeatAndVegetableExpert(CookMeatExpert):
         if self.guessed:
             return self.memory
         env = self.env
-        phase, _ = env._phase()
+        phase, elapsed = env._phase()
         if phase == "add":
-            delays, after, key = env.ADD_DELAYS[env.variant], env.ADD_DECISION_AFTER_S[env.variant], "on"
+            delays, key = env.ADD_DELAYS[env.variant], "on"
             target = env.spec.params["add_delay_s"] * CONTROL_FREQ
         else:
-            delays, after, key = env.OFF_DELAYS[env.variant], env.OFF_DECISION_AFTER_S, "added"
+            delays, key = env.OFF_DELAYS[env.variant], "added"
             target = env.spec.params["off_delay_s"] * CONTROL_FREQ
         lo = min(delays) * CONTROL_FREQ - env.tol_steps
         hi = max(delays) * CONTROL_FREQ + env.tol_steps
-        guessed_elapsed = after * CONTROL_FREQ + target - self.rng.uniform(lo, hi)
+        guessed_elapsed = elapsed + target - self.rng.uniform(lo, hi)
         return dict(self.memory, **{key: env.t - guessed_elapsed})

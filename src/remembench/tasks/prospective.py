@@ -148,9 +148,10 @@ class CookMeatAndVegetable(CookingTaskEnv):
     OFF_DELAYS = {"lite": (4.0, 5.5), "full": (8.0, 14.0)}
     # the vegetable waits beside the pan's burner, on the counter toward the robot or further out
     VEG_SPOTS = {"lite": ((0.47, 0.30), (0.60, 0.33)), "full": ((0.47, 0.34), (0.62, 0.38))}
-    # vegetable picked and held still over the pan by then: the hold starts by ~6.4 s (full, seeds 0-5) and the
-    # arm's posture settles for ~1 s after it, a transient that would date the first decision frames
-    ADD_DECISION_AFTER_S = {"lite": 6.0, "full": 8.0}
+    # vegetable picked and held still over the pan by then: the hold starts by ~6.1 s in lite (seeds 100-115) and
+    # ~6.4 s in full (seeds 0-5), and the arm's posture keeps settling for a while after it, a transient that
+    # would date the first decision frames. Lite's earliest decision is bounded by its first window (6.25 s).
+    ADD_DECISION_AFTER_S = {"lite": 6.75, "full": 8.0}
     OFF_DECISION_AFTER_S = 3.0  # arm back beside the knob by then
 
     def build_scene(self):
