@@ -9,8 +9,13 @@ from remembench.experts.skills import GRIPPER_CLOSED
 from remembench.tasks.base import CONTROL_FREQ
 from remembench.tasks.layout import TOP_Z
 
-PUSH_LEAD_STEPS = 6  # the off-push takes about this many steps from the waiting pose until the flame goes out
-ADD_LEAD_STEPS = 4  # lowering the vegetable into the pan and letting go takes about this long
+# How many steps before the stated time the expert starts acting, measured from its own episodes (lite and full,
+# 2026-12-12): the off-push takes 11 steps from the waiting pose until the flame goes out, lowering the vegetable
+# and letting go 16-18 steps until it rests in the pan. Leads that are too short put every event late in its
+# window (0.25 s and 0.65 s of the 0.75 s lite tolerance), which also pushes the memoryless expert's uniformly
+# drawn events out of the last window: its success fell below chance (0.16 against 0.25).
+PUSH_LEAD_STEPS = 11
+ADD_LEAD_STEPS = 17
 
 
 class CookMeatExpert(Expert):

@@ -142,16 +142,17 @@ class CookMeatAndVegetable(CookingTaskEnv):
 
     TASK = "CookMeatAndVegetable"
     MEMORY_VARIABLE = "elapsed_times"
-    HORIZONS = {"lite": 400, "full": 1400}
+    HORIZONS = {"lite": 440, "full": 1400}
     DESCRIPTION = "Turn the burner on, add the vegetable after d1 seconds, turn the burner off d2 seconds later."
-    ADD_DELAYS = {"lite": (7.0, 8.5), "full": (10.0, 16.0)}
+    # lite's first delay leaves time to pick the vegetable (held over the pan by ~6.1 s), settle, and lower it (~0.85 s)
+    ADD_DELAYS = {"lite": (8.0, 9.5), "full": (10.0, 16.0)}
     OFF_DELAYS = {"lite": (4.0, 5.5), "full": (8.0, 14.0)}
     # the vegetable waits beside the pan's burner, on the counter toward the robot or further out
     VEG_SPOTS = {"lite": ((0.47, 0.30), (0.60, 0.33)), "full": ((0.47, 0.34), (0.62, 0.38))}
     # vegetable picked and held still over the pan by then: the hold starts by ~6.1 s in lite (seeds 100-115) and
     # ~6.4 s in full (seeds 0-5), and the arm's posture keeps settling for a while after it, a transient that
-    # would date the first decision frames. Lite's earliest decision is bounded by its first window (6.25 s).
-    ADD_DECISION_AFTER_S = {"lite": 6.75, "full": 8.0}
+    # would date the first decision frames
+    ADD_DECISION_AFTER_S = {"lite": 7.0, "full": 8.0}
     OFF_DECISION_AFTER_S = 3.0  # arm back beside the knob by then
 
     def build_scene(self):
