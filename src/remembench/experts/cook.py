@@ -123,7 +123,7 @@ class CookMeatAndVegetableExpert(CookMeatExpert):
         else:
             delays, key = env.OFF_DELAYS[env.variant], "added"
             target = env.spec.params["off_delay_s"] * CONTROL_FREQ
-        lo = min(delays) * CONTROL_FREQ - env.tol_steps
-        hi = max(delays) * CONTROL_FREQ + env.tol_steps
-        guessed_elapsed = elapsed + target - self.rng.uniform(lo, hi)
+        # a delay drawn at random, then a time within its window (lite's windows do not tile the range)
+        drawn = float(self.rng.choice(delays)) * CONTROL_FREQ
+        guessed_elapsed = elapsed + target - self.rng.uniform(drawn - env.tol_steps, drawn + env.tol_steps)
         return dict(self.memory, **{key: env.t - guessed_elapsed})

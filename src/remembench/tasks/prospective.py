@@ -142,11 +142,14 @@ class CookMeatAndVegetable(CookingTaskEnv):
 
     TASK = "CookMeatAndVegetable"
     MEMORY_VARIABLE = "elapsed_times"
-    HORIZONS = {"lite": 440, "full": 1400}
+    HORIZONS = {"lite": 500, "full": 1400}
     DESCRIPTION = "Turn the burner on, add the vegetable after d1 seconds, turn the burner off d2 seconds later."
-    # lite's first delay leaves time to pick the vegetable (held over the pan by ~6.1 s), settle, and lower it (~0.85 s)
-    ADD_DELAYS = {"lite": (8.0, 9.5), "full": (10.0, 16.0)}
-    OFF_DELAYS = {"lite": (4.0, 5.5), "full": (8.0, 14.0)}
+    # Lite's first delay leaves time to pick the vegetable (held over the pan by ~6.1 s), settle, and lower it
+    # (~0.85 s). Each timer's two delays lie far enough apart that the longer one is still being waited for well
+    # past their midpoint (where the decision steps' memory class changes), else the probe never sees its class.
+    # Lite's windows (+-0.75 s) then leave gaps: the memoryless expert draws a delay, then a time in its window.
+    ADD_DELAYS = {"lite": (8.0, 11.0), "full": (10.0, 16.0)}
+    OFF_DELAYS = {"lite": (4.0, 6.5), "full": (8.0, 14.0)}
     # the vegetable waits beside the pan's burner, on the counter toward the robot or further out
     VEG_SPOTS = {"lite": ((0.47, 0.30), (0.60, 0.33)), "full": ((0.47, 0.34), (0.62, 0.38))}
     # vegetable picked and held still over the pan by then: the hold starts by ~6.1 s in lite (seeds 100-115) and
