@@ -10,6 +10,7 @@ import pytest
 import remembench
 from _remembench_helpers import LITE_TASKS, cached_env
 from remembench.rollout import run_expert_episode
+from remembench.tasks.base import CONTROL_FREQ
 
 
 @pytest.mark.parametrize("task", LITE_TASKS)
@@ -159,5 +160,5 @@ def test_vegetable_decision_steps_start_after_the_arm_has_settled():
 
     res = run_expert_episode(env, seed=4, memory_class=0, on_decision=on_decision)
     assert res.success and seen
-    assert seen[0][0] >= se.ADD_DECISION_AFTER_S["full"] * 20
+    assert seen[0][0] >= se.ADD_DECISION_AFTER_S["full"] * CONTROL_FREQ
     assert max(v for _, v in seen) < 2e-3, seen[:5]

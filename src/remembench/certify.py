@@ -40,13 +40,19 @@ PROBE_EVERY = 4  # sample every 4th decision step for the probe
 # and sub-pixel jitter of a resting arm (physics, not task information) drown in it; an arm or an
 # object a few millimetres elsewhere does not.
 PROPRIO_NOISE = 5e-3
-PROBE_METHOD = "leave-one-episode-out 1-NN"
 PIXEL_NOISE = 0.02
+PROBE_METHOD = "leave-one-episode-out 1-NN"
+
+
+def chance_margin(chance: float, n: int) -> float:
+    """0.1, or two binomial standard errors of a rate at ``chance`` over ``n`` trials if larger: how far from
+    chance a measured rate may fall by sampling noise alone (the memoryless check and the probe's threshold)."""
+    return float(max(MEMORYLESS_TOLERANCE, 2 * np.sqrt(chance * (1 - chance) / n)))
 
 
 def memoryless_tolerance(chance: float, episodes: int) -> float:
-    """0.1, or two binomial standard errors of a success rate at ``chance`` over ``episodes`` if larger."""
-    return float(max(MEMORYLESS_TOLERANCE, 2 * np.sqrt(chance * (1 - chance) / episodes)))
+    """How far the memoryless expert's success over ``episodes`` may fall from chance."""
+    return chance_margin(chance, episodes)
 
 
 def _features(images: dict, obs: dict, rng: np.random.Generator | None = None) -> np.ndarray:
@@ -162,7 +168,7 @@ def _probe_context(samples: dict, rng: np.random.Generator) -> dict:
     x, y = np.stack(xs), np.array(ys)
     acc = loo_1nn_balanced_accuracy(x, y, rng, groups=np.array(groups))
     chance = 1.0 / len(present)
-    threshold = chance + max(0.1, 2 * np.sqrt(chance * (1 - chance) / len(y)))
+    threshold = chance + chance_margin(chance, len(y))
     return {"informative": bool(acc > threshold), "accuracy": acc, "threshold": float(threshold),
             "samples_per_class": counts, "balanced_samples": int(len(y)), "episodes": int(len(set(groups))),
             "method": PROBE_METHOD}
@@ -188,16 +194,17 @@ def certify(task: str, variant: str = "lite", episodes: int = 50, seed: int = 0,
     probe = decision_probe(task, variant, probe_episodes or max(2 * env.unwrapped.sim_env.num_choices, min(episodes, 24)))
     expert = float(np.mean([r.success for r in results["expert"]]))
     memoryless = float(np.mean([r.success for r in results["memoryless"]]))
+    tolerance = memoryless_tolerance(chance, episodes)
     cert = {
         "task": task, "variant": variant, "episodes": episodes,
         "expert_success": expert, "memoryless_success": memoryless, "chance": chance,
         "decision_obs_informative": probe["informative"],
-        "memoryless_tolerance": memoryless_tolerance(chance, episodes),
-        "passed": bool(expert >= EXPERT_TARGET and abs(memoryless - chance) <= memoryless_tolerance(chance, episodes)
-                       and not probe["informative"]),
+        "memoryless_tolerance": tolerance,
+        "passed": bool(expert >= EXPERT_TARGET and abs(memoryless - chance) <= tolerance and not probe["informative"]),
         "expert_mean_steps": float(np.mean([r.steps for r in results["expert"]])),
         "expert_mean_seconds": float(np.mean([r.seconds for r in results["expert"]])),
-        "decision_probe": probe, "probe_method": PROBE_METHOD, "seed": seed, "wall_seconds": time.perf_counter() - t0,
+        "decision_probe": probe, "probe_method": PROBE_METHOD, "probe_episodes": probe_episodes, "seed": seed,
+        "wall_seconds": time.perf_counter() - t0,
     }
     return cert
 
@@ -245,7 +252,6 @@ def run(args) -> int:
             print(f"{task}-{args.variant}: kept the finished certificate in {args.json}", flush=True)
         else:
             cert = certify(task, args.variant, args.episodes, args.seed, args.probe_episodes, progress=True)
-            cert["probe_episodes"] = args.probe_episodes
         certs.append(cert)
         print(json.dumps({k: v for k, v in cert.items() if k != "decision_probe"}, indent=None), flush=True)
         if args.json is not None:
