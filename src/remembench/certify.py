@@ -106,8 +106,7 @@ def decision_probe(task: str, variant: str, episodes: int, seed: int = 10_000, c
 
     env = make(task, variant, render=False, camera_size=camera_size)
     k = env.unwrapped.sim_env.num_choices
-    samples: dict[int, list] = collections.defaultdict(list)  # memory class at the decision step -> features
-    first_frames: dict[int, dict] = {}
+    samples: dict[tuple, list] = collections.defaultdict(list)  # (context, class) -> [(features, episode id)]
 
     def on_decision(e, obs, info):
         if info["memory_class"] is None:
