@@ -113,6 +113,28 @@ def test_causal_and_reads_the_previous_action(name):
     assert not torch.allclose(out[:, 3], ref[:, 3], atol=1e-4)
 
 
+@pytest.mark.parametrize("name", ALL)
+def test_prev_action_drop_one_removes_the_action_input_in_training_and_streaming(name):
+    torch.manual_seed(0)
+    p = small(name, prev_action_drop=1.0)
+    batch = batch_for(p, steps=6)
+    acted = {k: v.clone() for k, v in batch.items()}
+    acted["action"][:, :, 0] += 3.0  # every executed action changes; targets are not inputs
+    assert torch.allclose(p.predict_action_chunk(acted), p.predict_action_chunk(batch), atol=1e-5)
+    assert torch.allclose(stream(p, acted), stream(p, batch), atol=1e-5)
+
+
+def test_prev_action_drop_masks_that_share_of_steps_while_training_only():
+    torch.manual_seed(0)
+    p = small("prism", prev_action_drop=0.5)
+    valid = torch.ones(4000, dtype=torch.bool)
+    assert torch.equal(p.eval()._drop_prev_actions(valid), valid)  # inference reads every action
+    kept = p.train()._drop_prev_actions(valid).float().mean().item()
+    assert 0.45 < kept < 0.55
+    with pytest.raises(ConfigError, match="prev_action_drop"):
+        prism.make_policy("prism", prev_action_drop=1.5)
+
+
 @pytest.mark.parametrize("language", ["step", "prefix"])
 @pytest.mark.parametrize("name", ALL)
 def test_streaming_equals_batch_within_and_beyond_memory(name, language):

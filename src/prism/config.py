@@ -57,6 +57,11 @@ class PolicyConfig:
                          "blind" (one scalar per layer), "none", "sink" (attention sink, no gate)
       attn_token_drop    probability of dropping a key token from attention while training
       attn_logit_scale   multiplies the attention logits (1 = standard 1/sqrt(d_head))
+    Inputs
+      prev_action_drop   probability, while training, of replacing a step's previous-action
+                         token with the "no action" token (a copycat guard: with the whole
+                         action history in memory a policy can continue a demonstration's
+                         motion instead of reading the scene); 1 removes the token everywhere
     Loss
       loss               "l1", "l2" or "gaussian" (negative log-likelihood)
       head_hidden        hidden width of the 2-layer action-chunk MLP
@@ -82,6 +87,7 @@ class PolicyConfig:
     gate: str = "mlp"
     attn_token_drop: float = 0.0
     attn_logit_scale: float = 1.0
+    prev_action_drop: float = 0.0
     loss: str = "l1"
     head_hidden: int = 512
 
@@ -111,6 +117,8 @@ class PolicyConfig:
         _check(0.0 <= self.attn_token_drop < 1.0,
                f"attn_token_drop must be in [0, 1), got {self.attn_token_drop}")
         _check(self.attn_logit_scale > 0, f"attn_logit_scale must be > 0, got {self.attn_logit_scale}")
+        _check(0.0 <= self.prev_action_drop <= 1.0,
+               f"prev_action_drop must be in [0, 1], got {self.prev_action_drop}")
         _check(0.0 <= self.dropout < 1.0, f"dropout must be in [0, 1), got {self.dropout}")
         _check(self.ffn_mult > 0, f"ffn_mult must be > 0, got {self.ffn_mult}")
 

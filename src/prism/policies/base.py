@@ -261,6 +261,7 @@ class Policy(nn.Module):
             p0 = _get(batch, "observation.previous_action", (b, self.config.action_dim))
             prev[:, 0] = self.normalizer.action(p0)
             prev_valid[:, 0] = ~_get_mask(batch, "observation.previous_action_is_pad", (b,), device)
+        prev_valid = self._drop_prev_actions(prev_valid)
         text = self._text(batch.get("task"), b)
         tokens = self.tokenizer(state, feats, prev, prev_valid, self.tokenizer.step_language(text))
         prefix = self.tokenizer.prefix(text)
@@ -272,6 +273,16 @@ class Policy(nn.Module):
         else:
             timestep = torch.arange(t, device=device).expand(b, t)
         return self.encode(tokens, prefix, timestep, step_pad), step_pad
+
+    def _drop_prev_actions(self, prev_valid: Tensor) -> Tensor:
+        """prev_action_drop: while training, each previous-action token becomes "no action" with
+        that probability; at 1 it always does, in training and in inference alike."""
+        p = self.config.prev_action_drop
+        if p >= 1.0:
+            return torch.zeros_like(prev_valid)
+        if p > 0.0 and self.training:
+            return prev_valid & (torch.rand(prev_valid.shape, device=prev_valid.device) >= p)
+        return prev_valid
 
     def forward(self, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:
         """Behavior-cloning loss supervising every timestep of the window (causally)."""
@@ -323,6 +334,7 @@ class Policy(nn.Module):
         if obs.get("action") is not None and self._t > 0:
             prev = self.normalizer.action(_get(obs, "action", (b, self.config.action_dim)))
             prev_valid[:] = True
+        prev_valid = self._drop_prev_actions(prev_valid)
         if self._t == 0:
             text = self._text(obs.get("task"), b)
             self._prefix, self._language = self.tokenizer.prefix(text), self.tokenizer.step_language(text)
