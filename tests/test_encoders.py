@@ -90,6 +90,22 @@ def test_patch16_is_hand_computable():
     torch.testing.assert_close(enc_small.encode(many), enc.encode(many))
 
 
+def test_patch_pool_size_sharpens_at_the_same_token_count():
+    enc = load_frozen_encoder("patch4x8")
+    assert (enc.num_tokens, enc.feature_dim) == (4, 192)
+    img = np.zeros((1, 32, 32, 3), np.uint8)
+    img[0, 2:4, 18:20] = 255        # a 2x2 white dot in patch (row 0, col 1): pooled cell (1, 1) of it
+    f = enc.encode(img)[0].numpy().reshape(4, 8, 8, 3)
+    np.testing.assert_allclose(f[1, 1, 1], 0.5, atol=1e-6)
+    assert (f[[0, 2, 3]] == -0.5).all() and (f[1].sum(-1) > -1.5).sum() == 1
+    # the default pool (4) blurs the same dot into a quarter-bright cell
+    coarse = load_frozen_encoder("patch4").encode(img)[0].numpy().reshape(4, 4, 4, 3)
+    np.testing.assert_allclose(coarse[1, 0, 0], 0.25 - 0.5, atol=1e-6)
+    assert load_frozen_encoder("patch4x4").encode(img).equal(load_frozen_encoder("patch4").encode(img))
+    with pytest.raises(EncoderIdError, match="P >= 1"):
+        load_frozen_encoder("patch4x0")
+
+
 def test_frozen_encoder_rejects_bad_images():
     enc = load_frozen_encoder("patch16")
     with pytest.raises(ValueError, match=r"uint8 images \(N, H, W, 3\), got float32 \(2, 3, 16, 16\)"):

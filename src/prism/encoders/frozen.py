@@ -2,11 +2,12 @@
 
 ``load_frozen_encoder(encoder_id)`` returns a :class:`FrozenEncoder`. Encoder ids:
 
-``patch<K>`` (e.g. ``patch16``, ``patch4``, ``patch64``; K a square number)
+``patch<K>`` / ``patch<K>x<P>`` (e.g. ``patch16``, ``patch4``, ``patch4x8``; K a square number)
     Parameter-free: the image is split into a sqrt(K) x sqrt(K) grid of patches and each patch
-    is average-pooled to 4x4 pixels and flattened -> K tokens of D = 48 (RGB in [-0.5, 0.5]).
-    Deterministic, no weights, any image size; a strong cheap baseline for 128x128 renders and
-    the recommended encoder for small CPU runs.
+    is average-pooled to P x P pixels (default 4) and flattened -> K tokens of D = 3 P^2 (RGB in
+    [-0.5, 0.5]). Deterministic, no weights, any image size; a strong cheap baseline for 128x128
+    renders and the recommended encoder for small CPU runs. A larger P sharpens the image at the
+    same token count, so the policy's attention costs the same (only its input projection grows).
 ``cnn-random`` / ``cnn-random-<seed>``
     The small CNN of ``prism.encoders.cnn`` (K = 16, D = 64), randomly initialised with a fixed
     seed (default 0) and frozen: a "random features" baseline.
@@ -38,10 +39,10 @@ from torch import Tensor, nn
 from .grid import token_grid
 from .weights import WeightsError, file_sha256, load_into, load_state_dict_file
 
-ENCODER_KINDS = ("patch<K>", "cnn-random[-<seed>]", "vit-mae:<folder>", "resnet18:<file>")
+ENCODER_KINDS = ("patch<K>[x<P>]", "cnn-random[-<seed>]", "vit-mae:<folder>", "resnet18:<file>")
 # Bump when a built-in encoder's computation changes, so caches built by older code become stale.
 BUILTIN_CODE_VERSION = 1
-PATCH_POOL = 4  # pixels per patch side after pooling (D = 3 * PATCH_POOL**2)
+PATCH_POOL = 4  # default pixels per patch side after pooling (D = 3 * pool**2)
 
 
 class EncoderIdError(ValueError):
@@ -89,16 +90,18 @@ class FrozenEncoder:
 class PatchPoolEncoder(FrozenEncoder):
     """Parameter-free: average-pool each patch of a square grid to PATCH_POOL^2 pixels."""
 
-    def __init__(self, encoder_id: str, num_tokens: int, **kw):
+    def __init__(self, encoder_id: str, num_tokens: int, pool: int = PATCH_POOL, **kw):
         rows, cols = token_grid(num_tokens)
         if rows != cols:
             raise EncoderIdError(f"encoder id {encoder_id!r}: patch<K> needs a square K (4, 9, 16, 64, ...), "
                                  f"got K={num_tokens}")
-        super().__init__(encoder_id, num_tokens, 3 * PATCH_POOL ** 2, **kw)
-        self.grid = rows
+        if pool < 1:
+            raise EncoderIdError(f"encoder id {encoder_id!r}: patch<K>x<P> needs P >= 1 pixels per patch side")
+        super().__init__(encoder_id, num_tokens, 3 * pool ** 2, **kw)
+        self.grid, self.pool = rows, pool
 
     def _encode(self, images: Tensor) -> Tensor:
-        g, p = self.grid, PATCH_POOL
+        g, p = self.grid, self.pool
         x = F.adaptive_avg_pool2d(images, (g * p, g * p)) - 0.5        # (n, 3, g*p, g*p)
         x = x.reshape(x.shape[0], 3, g, p, g, p).permute(0, 2, 4, 3, 5, 1)  # (n, g, g, p, p, 3)
         return x.reshape(x.shape[0], g * g, p * p * 3)
@@ -182,9 +185,10 @@ def load_frozen_encoder(encoder_id: str, device: str | torch.device = "cpu", bat
     """Build the frozen encoder named by ``encoder_id`` (see the module docstring for the ids)."""
     kind, arg = _split(encoder_id)
     kw = dict(device=device, batch_size=batch_size)
-    m = re.fullmatch(r"patch(\d+)", encoder_id)
+    m = re.fullmatch(r"patch(\d+)(?:x(\d+))?", encoder_id)
     if m:
-        return PatchPoolEncoder(encoder_id, int(m.group(1)), fingerprint=encoder_fingerprint(encoder_id), **kw).to(device)
+        return PatchPoolEncoder(encoder_id, int(m.group(1)), int(m.group(2) or PATCH_POOL),
+                                fingerprint=encoder_fingerprint(encoder_id), **kw).to(device)
     m = re.fullmatch(r"cnn-random(?:-(\d+))?", encoder_id)
     if m:
         from .cnn import CNNConfig, ConvTokenEncoder
@@ -220,4 +224,4 @@ def load_frozen_encoder(encoder_id: str, device: str | torch.device = "cpu", bat
         return ModuleEncoder(encoder_id, module, 16, ResNet18Trunk.out_channels, mean=IMAGENET_MEAN,
                              std=IMAGENET_STD, fingerprint=encoder_fingerprint(encoder_id), **kw).to(device)
     raise EncoderIdError(f"unknown encoder id {encoder_id!r}; known kinds: {', '.join(ENCODER_KINDS)} "
-                         "(e.g. 'patch16', 'cnn-random', 'vit-mae:runs/mae', 'resnet18:weights/resnet18.pth')")
+                         "(e.g. 'patch16', 'patch4x8', 'cnn-random', 'vit-mae:runs/mae', 'resnet18:weights/resnet18.pth')")
