@@ -8,6 +8,7 @@ import torch
 import prism
 from prism.config import ConfigError
 from prism.nn.attention import Attention, AttentionGate
+from prism.nn.heads import ActionChunkHead, bc_loss
 from prism.nn.resampler import Resampler
 from prism.policies import BatchError
 
@@ -283,13 +284,51 @@ def test_padded_targets_do_not_contribute_to_loss():
     assert torch.allclose(loss_a, loss_b)
 
 
-@pytest.mark.parametrize("loss", ["l1", "l2", "gaussian"])
+@pytest.mark.parametrize("loss", ["l1", "l2", "gaussian", "gmm"])
 def test_losses_are_finite_and_differentiable(loss):
     p = small("prism", loss=loss).train()
     value, _ = p(random_batch(p.config, steps=3))
     value.backward()
     assert torch.isfinite(value)
     assert p.head.net[-1].weight.grad is not None
+
+
+def _fit_head(loss: str, targets: torch.Tensor, steps: int = 300) -> torch.Tensor:
+    torch.manual_seed(0)
+    head = ActionChunkHead(8, 32, chunk_size=2, action_dim=1, loss=loss, components=3)
+    x = torch.ones(len(targets), 8)  # one input, two answers: the demonstrations split
+    opt = torch.optim.Adam(head.parameters(), lr=1e-2)
+    valid = torch.ones(len(targets), 2, dtype=torch.bool)
+    for _ in range(steps):
+        pred, extra = head(x)
+        loss_value = bc_loss(loss, pred, extra, targets, valid)
+        opt.zero_grad()
+        loss_value.backward()
+        opt.step()
+    return head(x[:1])[0].detach()
+
+
+def test_gmm_head_commits_to_one_mode_where_regression_averages_them():
+    targets = torch.tensor([1.0, -1.0]).repeat(8)[:, None, None].expand(16, 2, 1).clone()
+    averaged = _fit_head("l2", targets)
+    committed = _fit_head("gmm", targets)
+    assert averaged.abs().max() < 0.1
+    assert ((committed - 1).abs().max() < 0.1) or ((committed + 1).abs().max() < 0.1), committed
+
+
+def test_gmm_loss_ignores_padded_entries_and_streams_like_the_batch():
+    torch.manual_seed(0)
+    p = small("prism", loss="gmm", gmm_components=3)
+    batch = random_batch(p.config, steps=5)
+    assert torch.allclose(stream(p, batch), p.predict_action_chunk(batch), atol=1e-5)
+    batch["action_is_pad"] = torch.zeros(batch["action"].shape[:3], dtype=torch.bool)
+    batch["action_is_pad"][:, :, 2:] = True
+    loss_a, _ = p(batch)
+    batch["action"][:, :, 2:] += 100.0
+    loss_b, _ = p(batch)
+    assert torch.allclose(loss_a, loss_b)
+    with pytest.raises(ConfigError, match="gmm_components"):
+        prism.make_policy("prism", loss="gmm", gmm_components=0)
 
 
 # --------------------------------------------------------------------------- bad input ---

@@ -160,7 +160,7 @@ class Policy(nn.Module):
         self.tokenizer = ObservationTokenizer(config)
         self.normalizer = Normalizer(config)
         self.head = ActionChunkHead(config.d_model, config.head_hidden, config.chunk_size, config.action_dim,
-                                    gaussian=config.loss == "gaussian")
+                                    loss=config.loss, components=config.gmm_components)
         self._memory: Any = None
         self._t = 0
         self._batch_size = 0
@@ -294,8 +294,8 @@ class Policy(nn.Module):
         b, t = step_pad.shape
         target = _get(batch, "action", (b, t, cfg.chunk_size, cfg.action_dim))
         valid = ~_get_mask(batch, "action_is_pad", (b, t, cfg.chunk_size), target.device) & ~step_pad[..., None]
-        pred, log_std = self.head(feats)
-        loss = bc_loss(cfg.loss, pred, log_std, self.normalizer.action(target), valid)
+        pred, extra = self.head(feats)
+        loss = bc_loss(cfg.loss, pred, extra, self.normalizer.action(target), valid)
         metrics = {"bc_loss": float(loss.detach())}
         for name, aux in self.auxiliary_loss(feats, batch, ~step_pad).items():
             loss = loss + aux
