@@ -284,7 +284,7 @@ def test_padded_targets_do_not_contribute_to_loss():
     assert torch.allclose(loss_a, loss_b)
 
 
-@pytest.mark.parametrize("loss", ["l1", "l2", "gaussian", "gmm"])
+@pytest.mark.parametrize("loss", ["l1", "l2", "gaussian", "gmm", "wta"])
 def test_losses_are_finite_and_differentiable(loss):
     p = small("prism", loss=loss).train()
     value, _ = p(random_batch(p.config, steps=3))
@@ -308,17 +308,19 @@ def _fit_head(loss: str, targets: torch.Tensor, steps: int = 300) -> torch.Tenso
     return head(x[:1])[0].detach()
 
 
-def test_gmm_head_commits_to_one_mode_where_regression_averages_them():
+@pytest.mark.parametrize("loss", ["gmm", "wta"])
+def test_mode_heads_commit_to_one_mode_where_regression_averages_them(loss):
     targets = torch.tensor([1.0, -1.0]).repeat(8)[:, None, None].expand(16, 2, 1).clone()
     averaged = _fit_head("l2", targets)
-    committed = _fit_head("gmm", targets)
+    committed = _fit_head(loss, targets)
     assert averaged.abs().max() < 0.1
     assert ((committed - 1).abs().max() < 0.1) or ((committed + 1).abs().max() < 0.1), committed
 
 
-def test_gmm_loss_ignores_padded_entries_and_streams_like_the_batch():
+@pytest.mark.parametrize("loss", ["gmm", "wta"])
+def test_mode_head_losses_ignore_padded_entries_and_stream_like_the_batch(loss):
     torch.manual_seed(0)
-    p = small("prism", loss="gmm", gmm_components=3)
+    p = small("prism", loss=loss, head_components=3)
     batch = random_batch(p.config, steps=5)
     assert torch.allclose(stream(p, batch), p.predict_action_chunk(batch), atol=1e-5)
     batch["action_is_pad"] = torch.zeros(batch["action"].shape[:3], dtype=torch.bool)
@@ -327,8 +329,8 @@ def test_gmm_loss_ignores_padded_entries_and_streams_like_the_batch():
     batch["action"][:, :, 2:] += 100.0
     loss_b, _ = p(batch)
     assert torch.allclose(loss_a, loss_b)
-    with pytest.raises(ConfigError, match="gmm_components"):
-        prism.make_policy("prism", loss="gmm", gmm_components=0)
+    with pytest.raises(ConfigError, match="head_components"):
+        prism.make_policy("prism", loss=loss, head_components=0)
 
 
 # --------------------------------------------------------------------------- bad input ---

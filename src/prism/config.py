@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 GATES = ("mlp", "linear", "blind", "none", "sink")
-LOSSES = ("l1", "l2", "gaussian", "gmm")
+LOSSES = ("l1", "l2", "gaussian", "gmm", "wta")
 DEFAULT_CAMERAS = ("robot0_agentview_center", "robot0_eye_in_hand")
 
 
@@ -63,11 +63,13 @@ class PolicyConfig:
                          action history in memory a policy can continue a demonstration's
                          motion instead of reading the scene); 1 removes the token everywhere
     Loss
-      loss               "l1", "l2", "gaussian" (negative log-likelihood) or "gmm" (a mixture
-                         of gmm_components Gaussians over the whole chunk; acts on the most
-                         probable component's mean, so it commits to one mode of the
-                         demonstrations instead of averaging them)
-      gmm_components     mixture components of the "gmm" loss
+      loss               "l1", "l2", "gaussian" (negative log-likelihood), "gmm" (a mixture of
+                         head_components Gaussians over the whole chunk) or "wta" (winner-take-
+                         all: head_components candidate chunks, the nearest one learns by L1,
+                         and a score per candidate learns which one that is). gmm and wta act
+                         on the most probable component, so they commit to one mode of the
+                         demonstrations instead of averaging them
+      head_components    components of the "gmm" / "wta" heads
       head_hidden        hidden width of the 2-layer action-chunk MLP
     """
 
@@ -93,7 +95,7 @@ class PolicyConfig:
     attn_logit_scale: float = 1.0
     prev_action_drop: float = 0.0
     loss: str = "l1"
-    gmm_components: int = 5
+    head_components: int = 5
     head_hidden: int = 512
 
     def __post_init__(self) -> None:
@@ -102,7 +104,7 @@ class PolicyConfig:
         self.cameras = tuple(self.cameras)
         for name in ("state_dim", "action_dim", "tokens_per_camera", "feature_dim", "text_dim",
                      "memory_steps", "chunk_size", "d_model", "n_layers", "n_heads",
-                     "head_hidden", "image_size", "gmm_components"):
+                     "head_hidden", "image_size", "head_components"):
             value = getattr(self, name)
             _check(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
                    f"{name} must be a positive integer, got {value!r}")

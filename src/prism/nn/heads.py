@@ -15,7 +15,8 @@ GMM_LOG_STD_RANGE = (-5.0, 2.0)
 
 
 class Mixture(NamedTuple):
-    """M whole-chunk components: means and log-stds (..., M, H, Da), logits (..., M)."""
+    """M whole-chunk components: means and log-stds (..., M, H, Da; log-stds only for "gmm"),
+    logits (..., M)."""
 
     means: Tensor
     log_std: Tensor
@@ -26,9 +27,10 @@ class ActionChunkHead(nn.Module):
     """2-layer MLP: feature (..., d) -> chunk (..., H, Da), plus what the loss needs besides it.
 
     ``loss`` "l1" / "l2": nothing; "gaussian": a log-std per entry; "gmm": a mixture of
-    ``components`` Gaussians over the whole chunk, and the chunk returned is the mean of the most
-    probable component. One mixture per chunk (not per action) keeps a chunk inside one mode:
-    where demonstrations split (left drawer or right drawer) it commits to one instead of
+    ``components`` Gaussians over the whole chunk; "wta": ``components`` candidate chunks and a
+    score for each (winner-take-all). For the last two the chunk returned is the most probable
+    component's. One choice per chunk (not per action) keeps a chunk inside one mode: where
+    demonstrations split (left drawer or right drawer) the head commits to one instead of
     averaging them into a motion that reaches neither.
     """
 
@@ -36,18 +38,20 @@ class ActionChunkHead(nn.Module):
                  components: int = 1):
         super().__init__()
         self.chunk_size, self.action_dim, self.loss = chunk_size, action_dim, loss
-        self.components = components if loss == "gmm" else 1
+        self.components = components if loss in ("gmm", "wta") else 1
         per_chunk = chunk_size * action_dim
-        out = {"gaussian": 2 * per_chunk, "gmm": self.components * (2 * per_chunk + 1)}.get(loss, per_chunk)
+        out = {"gaussian": 2 * per_chunk, "gmm": self.components * (2 * per_chunk + 1),
+               "wta": self.components * (per_chunk + 1)}.get(loss, per_chunk)
         self.net = nn.Sequential(nn.RMSNorm(d_model), nn.Linear(d_model, hidden), nn.GELU(), nn.Linear(hidden, out))
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor | Mixture | None]:
         y = self.net(x)
-        if self.loss == "gmm":
-            m = self.components
-            logits, rest = y[..., :m], y[..., m:].unflatten(-1, (m, self.chunk_size, 2 * self.action_dim))
-            means, log_std = rest.chunk(2, dim=-1)
-            mix = Mixture(means, log_std.clamp(*GMM_LOG_STD_RANGE), logits)
+        if self.loss in ("gmm", "wta"):
+            m, gmm = self.components, self.loss == "gmm"
+            logits = y[..., :m]
+            rest = y[..., m:].unflatten(-1, (m, self.chunk_size, (1 + gmm) * self.action_dim))
+            means, log_std = rest.chunk(2, dim=-1) if gmm else (rest, None)
+            mix = Mixture(means, log_std.clamp(*GMM_LOG_STD_RANGE) if gmm else None, logits)
             best = logits.argmax(-1)[..., None, None, None].expand(*means.shape[:-3], 1, *means.shape[-2:])
             return means.gather(-3, best).squeeze(-3), mix
         y = y.unflatten(-1, (self.chunk_size, -1))
@@ -71,6 +75,16 @@ def bc_loss(kind: str, pred: Tensor, extra: Tensor | Mixture | None, target: Ten
         log_lik = -(per * w.unsqueeze(-3)).sum((-2, -1))                       # (..., M)
         nll = -torch.logsumexp(torch.log_softmax(extra.logits, -1) + log_lik, -1)
         return nll.sum() / w.sum().clamp_min(1.0)
+    if kind == "wta":
+        # the candidate nearest the demonstration (L1) learns from it, and the scores learn to
+        # name that candidate: as fast as L1 regression, without averaging the modes
+        err = ((extra.means - target.unsqueeze(-3)).abs() * w.unsqueeze(-3)).sum((-2, -1))  # (..., M)
+        counted = w.sum((-2, -1))                                                              # (...)
+        winner = err.detach().argmin(-1)
+        nearest = err.gather(-1, winner[..., None]).squeeze(-1)
+        choice = nn.functional.cross_entropy(extra.logits.flatten(0, -2), winner.flatten(), reduction="none")
+        has = (counted > 0).to(pred.dtype).flatten()
+        return nearest.sum() / w.sum().clamp_min(1.0) + (choice * has).sum() / has.sum().clamp_min(1.0)
     if kind == "l1":
         per = (pred - target).abs()
     elif kind == "l2":

@@ -160,7 +160,7 @@ class Policy(nn.Module):
         self.tokenizer = ObservationTokenizer(config)
         self.normalizer = Normalizer(config)
         self.head = ActionChunkHead(config.d_model, config.head_hidden, config.chunk_size, config.action_dim,
-                                    loss=config.loss, components=config.gmm_components)
+                                    loss=config.loss, components=config.head_components)
         self._memory: Any = None
         self._t = 0
         self._batch_size = 0
