@@ -67,7 +67,8 @@ def _gaussian_nll(target: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:
 
 def bc_loss(kind: str, pred: Tensor, extra: Tensor | Mixture | None, target: Tensor, valid: Tensor) -> Tensor:
     """Mean per-element loss over valid (not padded) chunk entries. valid: pred.shape[:-1].
-    ``extra``: the head's second output (log-std for "gaussian", the :class:`Mixture` for "gmm")."""
+    ``extra``: the head's second output (log-std for "gaussian", the :class:`Mixture` for "gmm" and
+    "wta"). "wta" adds the mean cross-entropy of the scores over chunks with a valid entry."""
     w = valid.to(pred.dtype)[..., None].expand_as(pred)
     if kind == "gmm":
         # -log sum_m pi_m prod_{valid entries} N(target | mu_m, sigma_m), per chunk, over valid entries
