@@ -88,7 +88,7 @@ class FrozenEncoder:
 
 
 class PatchPoolEncoder(FrozenEncoder):
-    """Parameter-free: average-pool each patch of a square grid to PATCH_POOL^2 pixels."""
+    """Parameter-free: average-pool each patch of a square grid to pool x pool pixels (default PATCH_POOL)."""
 
     def __init__(self, encoder_id: str, num_tokens: int, pool: int = PATCH_POOL, **kw):
         rows, cols = token_grid(num_tokens)

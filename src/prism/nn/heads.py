@@ -12,6 +12,7 @@ LOG_STD_RANGE = (-7.0, 2.0)
 # A mixture's components may not sharpen as far: a near-deterministic expert would otherwise let
 # one component collapse onto its training targets (the likelihood grows without bound).
 GMM_LOG_STD_RANGE = (-5.0, 2.0)
+MODE_LOSSES = ("gmm", "wta")  # heads that pick one of several whole-chunk components
 
 
 class Mixture(NamedTuple):
@@ -19,7 +20,7 @@ class Mixture(NamedTuple):
     logits (..., M)."""
 
     means: Tensor
-    log_std: Tensor
+    log_std: Tensor | None
     logits: Tensor
 
 
@@ -38,7 +39,7 @@ class ActionChunkHead(nn.Module):
                  components: int = 1):
         super().__init__()
         self.chunk_size, self.action_dim, self.loss = chunk_size, action_dim, loss
-        self.components = components if loss in ("gmm", "wta") else 1
+        self.components = components if loss in MODE_LOSSES else 1
         per_chunk = chunk_size * action_dim
         out = {"gaussian": 2 * per_chunk, "gmm": self.components * (2 * per_chunk + 1),
                "wta": self.components * (per_chunk + 1)}.get(loss, per_chunk)
@@ -46,7 +47,7 @@ class ActionChunkHead(nn.Module):
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor | Mixture | None]:
         y = self.net(x)
-        if self.loss in ("gmm", "wta"):
+        if self.loss in MODE_LOSSES:
             m, gmm = self.components, self.loss == "gmm"
             logits = y[..., :m]
             rest = y[..., m:].unflatten(-1, (m, self.chunk_size, (1 + gmm) * self.action_dim))
@@ -80,11 +81,10 @@ def bc_loss(kind: str, pred: Tensor, extra: Tensor | Mixture | None, target: Ten
         # the candidate nearest the demonstration (L1) learns from it, and the scores learn to
         # name that candidate: as fast as L1 regression, without averaging the modes
         err = ((extra.means - target.unsqueeze(-3)).abs() * w.unsqueeze(-3)).sum((-2, -1))  # (..., M)
-        counted = w.sum((-2, -1))                                                              # (...)
         winner = err.detach().argmin(-1)
         nearest = err.gather(-1, winner[..., None]).squeeze(-1)
         choice = nn.functional.cross_entropy(extra.logits.flatten(0, -2), winner.flatten(), reduction="none")
-        has = (counted > 0).to(pred.dtype).flatten()
+        has = (w.sum((-2, -1)) > 0).to(pred.dtype).flatten()  # chunks with a valid entry
         return nearest.sum() / w.sum().clamp_min(1.0) + (choice * has).sum() / has.sum().clamp_min(1.0)
     if kind == "l1":
         per = (pred - target).abs()

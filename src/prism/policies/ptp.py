@@ -80,7 +80,7 @@ class PtpPolicy(PrismPolicy):
             return {}
         pred = self.past_head(features).unflatten(-1, (cfg.ptp_steps, cfg.action_dim))
         targets, valid = self.past_targets(batch, valid_steps)
-        kind = "l1" if cfg.loss in ("gaussian", "gmm", "wta") else cfg.loss  # the past head predicts means only
+        kind = cfg.loss if cfg.loss in ("l1", "l2") else "l1"  # the past head predicts means only
         return {"ptp_loss": cfg.ptp_weight * bc_loss(kind, pred, None, targets, valid)}
 
 
