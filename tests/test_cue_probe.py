@@ -1,0 +1,84 @@
+"""benchmarks/probe_cue_legibility.py: replayed labels are the task's own, and the probe can fail."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from _remembench_helpers import cached_env
+
+spec = importlib.util.spec_from_file_location(
+    "probe_cue_legibility", Path(__file__).parents[1] / "benchmarks" / "probe_cue_legibility.py")
+probe = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(probe)
+
+TASK = "RetrieveFruit"
+SEED = 123
+
+
+@pytest.fixture(scope="module")
+def recorded_demo(tmp_path_factory):
+    """One expert episode recorded like the collector does (states before each action), with its
+    per-step flags as the live env reported them."""
+    import remembench
+
+    env = cached_env(TASK)
+    obs, info = env.reset(seed=SEED)
+    expert = remembench.make_expert(env, seed=SEED)
+    expert.reset(obs, info)
+    states, actions, live = [], [], []
+    for _ in range(env.unwrapped.horizon):
+        states.append(env.unwrapped.get_state())
+        live.append((info["cue_window"], info["decision_step"] and not expert.committed, info["memory_class"]))
+        a = expert.act(obs, info)
+        actions.append(a)
+        obs, _, term, trunc, info = env.step(a)
+        if term or trunc:
+            break
+    assert info["success"], "the expert must solve the recorded episode"
+    path = tmp_path_factory.mktemp("cue") / "demo.hdf5"
+    with h5py.File(path, "w") as f:
+        g = f.create_group("data/demo_0")
+        g["actions"], g["states"] = np.stack(actions), np.stack(states)
+        g.attrs["ep_meta"] = json.dumps({"seed": SEED, "task": TASK, "variant": "lite", "expert_noise": 0.0})
+    return path, live
+
+
+def test_replay_labels_match_the_live_episode(recorded_demo):
+    path, live = recorded_demo
+    with h5py.File(path, "r") as f:
+        labels = probe.replay_labels(cached_env(TASK), f["data/demo_0"])
+    assert labels["cue_window"].tolist() == [c for c, _, _ in live]
+    assert labels["decision_step"].tolist() == [d for _, d, _ in live]
+    assert labels["cue_window"][0] and labels["decision_step"].any()
+    # the probe's decision steps stop where the expert commits, long before the episode ends
+    assert np.flatnonzero(labels["decision_step"]).max() < len(live) - 20
+
+
+def test_replay_of_an_altered_demo_stops_with_the_step(recorded_demo, tmp_path):
+    path, _ = recorded_demo
+    bad = tmp_path / "bad.hdf5"
+    with h5py.File(path, "r") as src, h5py.File(bad, "w") as f:
+        g = f.create_group("data/demo_0")
+        a = src["data/demo_0/actions"][()]
+        a[5] = -a[5] + 0.5  # one action no longer the one that produced the recorded states
+        g["actions"], g["states"] = a, src["data/demo_0/states"][()]
+        g.attrs["ep_meta"] = src["data/demo_0"].attrs["ep_meta"]
+    with h5py.File(bad, "r") as f, pytest.raises(probe.ReplayError, match="at step 6"):
+        probe.replay_labels(cached_env(TASK), f["data/demo_0"])
+
+
+def test_ridge_probe_reads_a_visible_class_and_not_a_hidden_one():
+    rng = np.random.default_rng(0)
+    groups = np.repeat(np.arange(30), 4)
+    y = np.repeat(rng.integers(3, size=30), 4)  # one class per episode, as a memory variable
+    noise = rng.normal(size=(len(y), 20))
+    visible = noise.copy()
+    visible[np.arange(len(y)), y] += 3.0  # each class lights up its own feature
+    assert probe.ridge_probe_accuracy(visible, y, groups) > 0.9
+    assert probe.ridge_probe_accuracy(noise, y, groups) < 0.6  # held-out episodes: near chance (1/3)
