@@ -33,6 +33,12 @@ import h5py
 import numpy as np
 import torch
 
+# Gaussian noise added to every feature before probing, as the certificate adds pixel noise: a
+# resting arm's sub-pixel jitter or a drawer closed a millimetre less is consistent across demos and
+# a noise-free linear probe on standardised features reads it, but it is far below what the
+# policies' brightness/contrast augmentation moves. In feature units: for the patch encoders these
+# are pixels in [-0.5, 0.5], so 0.02 is the certificate's pixel noise.
+FEATURE_NOISE = 0.02
 STATE_TOLERANCE = 1e-6  # replayed vs recorded simulator state (max abs): the collection is deterministic
 
 
@@ -50,7 +56,9 @@ def replay_labels(env, demo: h5py.Group) -> dict[str, np.ndarray]:
     import remembench
 
     meta = json.loads(demo.attrs["ep_meta"])
-    actions, states = demo["actions"][()], demo["states"][()]
+    # demos collected with execution perturbations were stepped with their executed actions
+    actions = demo["executed_actions"][()] if "executed_actions" in demo else demo["actions"][()]
+    states = demo["states"][()]
     obs, info = env.reset(seed=int(meta["seed"]))
     expert = remembench.make_expert(env, noise=float(meta.get("expert_noise", 0.0)), seed=int(meta["seed"]))
     expert.reset(obs, info)
@@ -63,6 +71,7 @@ def replay_labels(env, demo: h5py.Group) -> dict[str, np.ndarray]:
         cue.append(bool(info["cue_window"]))
         decision.append(bool(info["decision_step"]) and not expert.committed)
         expert.act(obs, info)  # advances the expert's state machine; the recorded action is what is applied
+        # (with perturbations the expert's noise-free action may differ: only its state machine matters)
         c = info["memory_class"]
         cls.append(-1 if c is None else int(c[-1] if isinstance(c, (tuple, list)) else c))
         obs, _, _, _, info = env.step(actions[t])
@@ -119,7 +128,8 @@ def ridge_probe_accuracy(x: np.ndarray, y: np.ndarray, groups: np.ndarray, folds
     return _balanced(pred, y_idx, len(classes))
 
 
-def probe(dataset: Path, encoder_id: str, every: int = 2, max_demos: int | None = None) -> dict:
+def probe(dataset: Path, encoder_id: str, every: int = 2, max_demos: int | None = None,
+          noise: float = FEATURE_NOISE) -> dict:
     import remembench
     from prism.data.features import open_feature_cache
 
@@ -131,9 +141,13 @@ def probe(dataset: Path, encoder_id: str, every: int = 2, max_demos: int | None 
                               horizon=max(f["data"][d]["actions"].shape[0] for d in demos) + 1)
         k = env.unwrapped.sim_env.num_choices
         samples = {"cue_window": [], "decision_step": []}
+        gaps = []  # control steps from the cue's last sight to the first decision: the memory span needed
         t0 = time.perf_counter()
         for gi, d in enumerate(demos):
             labels = replay_labels(env, f["data"][d])
+            cue_at, dec_at = np.flatnonzero(labels["cue_window"]), np.flatnonzero(labels["decision_step"])
+            if len(cue_at) and len(dec_at) and dec_at[0] > cue_at[0]:
+                gaps.append(int(dec_at[0] - cue_at[cue_at < dec_at[0]].max()))
             feats = {c: cache.features(d, c).astype(np.float32).reshape(len(labels["memory_class"]), -1)
                      for c in cache.cameras}
             for phase in samples:
@@ -152,10 +166,13 @@ def probe(dataset: Path, encoder_id: str, every: int = 2, max_demos: int | None 
         groups = np.array([g for _, _, g in rows_in])
         for view in views:
             x = np.stack([np.concatenate([fe[c] for c in view]) for fe, _, _ in rows_in])
+            x = x + np.random.default_rng(0).normal(0.0, noise, x.shape)
             rows[phase]["+".join(view)] = ridge_probe_accuracy(x, y, groups)
     return {"probe": "cue_legibility", "dataset": str(dataset), "task": meta0["task"], "variant": meta0["variant"],
-            "encoder_id": encoder_id, "demos": len(demos), "num_choices": k, "chance": 1.0 / k,
-            "every": every, "replay_seconds": round(replay_s, 1), "phases": rows}
+            "encoder_id": encoder_id, "feature_noise": noise, "demos": len(demos), "num_choices": k, "chance": 1.0 / k,
+            "every": every, "replay_seconds": round(replay_s, 1), "phases": rows,
+            "cue_to_decision_steps": ({"min": int(np.min(gaps)), "median": float(np.median(gaps)),
+                                       "max": int(np.max(gaps))} if gaps else None)}
 
 
 def main() -> None:
@@ -163,6 +180,8 @@ def main() -> None:
     p.add_argument("datasets", type=Path, nargs="+", help="demonstration files with a feature cache for --encoder")
     p.add_argument("--encoder", default="patch4", help="encoder id of the feature cache (built if missing)")
     p.add_argument("--every", type=int, default=2, help="probe every Nth labelled step")
+    p.add_argument("--noise", type=float, default=FEATURE_NOISE,
+                   help="std of the Gaussian noise added to the features (feature units; patch encoders: pixels)")
     p.add_argument("--max-demos", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", type=Path, default=Path("benchmarks/results/cue_legibility.json"))
@@ -170,12 +189,14 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     results = []
     for ds in args.datasets:
-        r = probe(ds, args.encoder, args.every, args.max_demos)
+        r = probe(ds, args.encoder, args.every, args.max_demos, args.noise)
         results.append(r)
         for phase, row in r["phases"].items():
             accs = " ".join(f"{v}={row[v]:.2f}" for v in row if v not in ("samples", "demos"))
             print(f"{r['task']:<28s} {phase:<13s} {row['samples']:5d} samples / {row['demos']:2d} demos  "
                   f"{accs or 'no labelled steps'}  (chance {r['chance']:.2f})", flush=True)
+        print(f"{r['task']:<28s} control steps from the cue's last sight to the first decision: "
+              f"{r['cue_to_decision_steps']}", flush=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"encoder_id": args.encoder, "results": results}, indent=2))
     print(f"wrote {args.json}")

@@ -138,6 +138,39 @@ def test_two_worker_processes_give_the_same_file_content(tmp_path):
                                           b.obs(d, "robot0_agentview_center_image"))
 
 
+def test_perturbed_collection_records_labels_and_what_was_executed(tmp_path):
+    """DART-style: the env steps with the expert's action plus smooth noise on the arm's translation;
+    ``actions`` stay the expert's, ``executed_actions`` replay the recorded states."""
+    plain = fake_collect(tmp_path / "plain.hdf5", 2, seed=5)
+    out = fake_collect(tmp_path / "pert.hdf5", 2, seed=5, perturb=0.3, perturb_steps=5)
+    with h5py.File(plain, "r") as f:
+        assert "executed_actions" not in f["data/demo_0"]
+    with h5py.File(out, "r") as f:
+        for d in f["data"]:
+            g = f["data"][d]
+            labels, executed, states = g["actions"][()], g["executed_actions"][()], g["states"][()]
+            meta = json.loads(g.attrs["ep_meta"])
+            assert meta["perturb"] == 0.3 and meta["perturb_steps"] == 5
+            diff = executed - labels
+            assert np.abs(diff[:, 3:]).max() == 0.0, "only the arm's translation is perturbed"
+            assert np.abs(diff[:, :3]).max() > 0.01
+            # smooth, not white: consecutive perturbations are strongly correlated (rho = exp(-1/5))
+            moving = np.abs(labels[:, :3]).max(1) >= 0.999  # full-speed steps: the noise is unscaled
+            noise = np.where(moving[:, None], diff[:, :3], np.nan)
+            a, b = noise[:-1].ravel(), noise[1:].ravel()
+            ok = np.isfinite(a) & np.isfinite(b)
+            if ok.sum() > 10:
+                assert np.corrcoef(a[ok], b[ok])[0, 1] > 0.5
+            # the fake env integrates pos += 0.05 * executed action: states follow the executed actions
+            np.testing.assert_allclose(states[1:, 2:5], states[:-1, 2:5] + 0.05 * executed[:-1, :3], atol=1e-5)
+    DemoFile(out).validate()
+    with pytest.raises(CollectionError, match=r"perturb: 0.3 there vs 0.0 now"):
+        fake_collect(out, 2, seed=5)
+    again = fake_collect(tmp_path / "again.hdf5", 2, seed=5, perturb=0.3, perturb_steps=5)
+    with DemoFile(out) as a, DemoFile(again) as b:
+        assert a.content_hash() == b.content_hash(), "the perturbation is seeded by the episode seed"
+
+
 # ----------------------------------------------------------------------------- resume
 
 def test_rerun_is_a_noop_and_a_larger_n_extends_the_file(tmp_path):
@@ -298,7 +331,8 @@ def test_kill_9_during_collection_then_resume_gives_exactly_n(tmp_path):
 def test_config_errors_name_the_field():
     base = dict(task="Fake", episodes=2, out=Path("x.hdf5"))
     for field, value in [("episodes", 0), ("workers", 0), ("seed", -1), ("camera_size", 2),
-                         ("horizon", 0), ("compression", "zstd"), ("env_factory", "no_colon")]:
+                         ("horizon", 0), ("compression", "zstd"), ("env_factory", "no_colon"),
+                         ("perturb", -0.1), ("perturb", 2.0), ("perturb_steps", 0.5)]:
         with pytest.raises(CollectionError, match=field):
             CollectConfig(**{**base, field: value})
     with pytest.raises(CollectionError, match=r"\.hdf5"):

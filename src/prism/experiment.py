@@ -78,14 +78,14 @@ def task_markdown(cells: list[dict]) -> str:
 def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path, *, episodes: int, trials: int,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
-             train_processes: int = 2) -> dict:
+             train_processes: int = 2, perturb: float = 0.0) -> dict:
     from .pipeline import evaluate_policy, needs_object_coords, prepare_data, run_config_for, train_in_parallel
 
     cells = []
     for task in tasks:
         # one dataset per task for every policy; with object coordinates if any policy reads them
         dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id,
-                               object_coords=needs_object_coords(policies))
+                               object_coords=needs_object_coords(policies), perturb=perturb)
         runs = [(policy, seed, f"{task}-{variant}-{policy}-seed{seed}") for policy in policies for seed in seeds]
         trained = train_in_parallel([run_config_for(policy, dataset, out / "runs", name, recipe=recipe,
                                                     overrides=list(overrides), encoder_id=encoder_id, seed=seed)
@@ -101,7 +101,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     (out / "table.md").write_text(md)
     data = {"cells": cells, "categories": table, "markdown": md, "tasks": tasks, "policies": policies,
             "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
-            "variant": variant, "recipe": recipe, "overrides": list(overrides)}
+            "variant": variant, "recipe": recipe, "overrides": list(overrides), "collect_perturb": perturb}
     write_json(out / "results.json", data)
     print(md)
     return data
@@ -110,11 +110,11 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
 def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism", seeds: list[int] = (0,),
                 episodes: int, trials: int, eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2,
                 num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
-                encoder_id: str = "patch4", train_processes: int = 2) -> dict:
+                encoder_id: str = "patch4", train_processes: int = 2, perturb: float = 0.0) -> dict:
     from .pipeline import evaluate_policy, needs_object_coords, prepare_data, run_config_for, train_in_parallel
 
     dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id,
-                           object_coords=needs_object_coords([policy]))
+                           object_coords=needs_object_coords([policy]), perturb=perturb)
     runs = [(n, seed, f"{task}-{variant}-{policy}-n{n}-seed{seed}") for n in memory for seed in seeds]
     configs = [run_config_for(policy, dataset, out / "runs", name, recipe=recipe, seed=seed,
                               overrides=[*overrides, f"model.memory_steps={n}"], encoder_id=encoder_id)
@@ -133,7 +133,8 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
         print(f"n={n} seed={seed}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
         write_json(out / "results.json", {"cells": cells})
     data = {"task": task, "variant": variant, "policy": policy, "cells": cells, "memory_steps": memory,
-            "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials}
+            "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
+            "collect_perturb": perturb}
     write_json(out / "results.json", data)
     plot_scaling(cells, out / "scaling.png", f"{policy} on {task}-{variant}")
     return data
@@ -178,6 +179,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         help="runs trained at once, one process and one torch thread each (1: in turn)")
     common.add_argument("--recipe", default="quickstart.yaml", help="training config (file or name in configs/)")
     common.add_argument("--encoder", default="patch4", help="frozen encoder id for the feature cache (the quickstart recipe's)")
+    common.add_argument("--perturb", type=float, default=0.0,
+                        help="collect the demonstrations with DART-style execution noise of this std "
+                             "(remembench collect --perturb; its own data file)")
     common.add_argument("--out", type=Path, required=True)
     common.add_argument("overrides", nargs="*", help="training overrides for every cell, e.g. train.max_steps=300")
     g = sub.add_parser("grid", parents=[common], help="tasks x policies x seeds, category table")
@@ -192,7 +196,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     common = dict(episodes=args.episodes, trials=args.trials, eval_seeds=tuple(args.eval_seeds), variant=args.variant,
                   workers=args.workers, num_envs=args.num_envs, recipe=args.recipe, overrides=args.overrides,
-                  encoder_id=args.encoder, train_processes=args.train_processes)
+                  encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.experiment == "grid":
         run_grid(args.tasks, args.policies, args.seeds, args.out, **common)

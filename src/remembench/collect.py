@@ -62,9 +62,10 @@ except ImportError:  # pragma: no cover - non-POSIX
 PART_PATTERN = re.compile(r"^episode_(\d+)\.hdf5$")
 # Settings that decide what episode i contains: a resume must use the same ones.
 RESUME_KEYS = ("task", "variant", "seed", "camera_size", "render", "horizon", "noise",
-               "max_steps", "env_factory", "expert_factory", "object_coords")
+               "max_steps", "env_factory", "expert_factory", "object_coords", "perturb", "perturb_steps")
 # what files written before a setting existed were collected with
-RESUME_DEFAULTS = {"object_coords": False}
+RESUME_DEFAULTS = {"object_coords": False, "perturb": 0.0, "perturb_steps": 10.0}
+ARM_TRANSLATION = slice(0, 3)  # PandaOmron BASIC controller: arm dx, dy, dz (docs/interfaces.md section 1)
 
 
 class CollectionError(RuntimeError):
@@ -98,6 +99,14 @@ class CollectConfig:
     render: bool = True
     horizon: int | None = None
     noise: float = 0.0
+    # DART-style execution perturbation: the env is stepped with the expert's action plus smooth
+    # (Ornstein-Uhlenbeck) noise on the arm's translation, std ``perturb`` in action units with a
+    # correlation time of ``perturb_steps`` control steps, scaled by how fast the expert is moving
+    # (so it acts in transit and fades where the expert converges on a grasp or holds still);
+    # ``actions`` keeps the expert's own (corrective) action, ``executed_actions`` what was
+    # executed. Demos then show the expert recovering from drift, not one exact path per episode.
+    perturb: float = 0.0
+    perturb_steps: float = 10.0
     object_coords: bool = False  # also record obs/object_coords(_is_pad), for coordinate-memory baselines
     max_attempts: int = 20
     max_steps: int = 20_000
@@ -121,6 +130,11 @@ class CollectConfig:
             raise CollectionError(f"horizon must be None or an integer >= 1, got {self.horizon!r}")
         if not 0.0 <= float(self.noise):
             raise CollectionError(f"noise must be >= 0, got {self.noise!r}")
+        if not (np.isfinite(self.perturb) and 0.0 <= float(self.perturb) <= 1.0):
+            raise CollectionError(f"perturb must be in [0, 1] (action units), got {self.perturb!r}")
+        if not (np.isfinite(self.perturb_steps) and float(self.perturb_steps) >= 1.0):
+            raise CollectionError(f"perturb_steps must be >= 1 control step, got {self.perturb_steps!r}")
+        self.perturb, self.perturb_steps = float(self.perturb), float(self.perturb_steps)
         if self.compression not in COMPRESSIONS:
             raise CollectionError(f"compression must be one of {COMPRESSIONS}, got {self.compression!r}")
         for name in ("env_factory", "expert_factory"):
@@ -161,6 +175,26 @@ def _default_env_factory(task: str, variant: str, **options: Any):
     import remembench
 
     return remembench.make(task, variant=variant, **options)
+
+
+class _Perturbation:
+    """Smooth noise added to the arm's translation command (an AR(1) / discretised OU process),
+    scaled by the command's speed (its largest translation component, at most 1)."""
+
+    def __init__(self, std: float, steps: float, seed: int):
+        self.std, self.active = std, std > 0
+        self.rho = float(np.exp(-1.0 / steps))
+        self.rng = np.random.default_rng([int(seed), 0x5EED])  # reproducible per episode seed
+        self.state = np.zeros(3)
+
+    def __call__(self, action: np.ndarray) -> np.ndarray:
+        if not self.active:
+            return action
+        self.state = self.rho * self.state + np.sqrt(1 - self.rho ** 2) * self.rng.normal(0.0, self.std, 3)
+        out = action.copy()
+        speed = min(1.0, float(np.abs(action[ARM_TRANSLATION]).max()))
+        out[ARM_TRANSLATION] = np.clip(out[ARM_TRANSLATION] + speed * self.state, -1.0, 1.0)
+        return out
 
 
 def _default_expert_factory(env, noise: float, seed: int):
@@ -204,7 +238,8 @@ class EpisodeRunner:
         instruction = str(obs.get("instruction", ""))
         keys = [k for k in obs if k != "instruction"]
         frames: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-        states, actions, rewards = [], [], []
+        states, actions, executed, rewards = [], [], [], []
+        perturbation = _Perturbation(self.cfg.perturb, self.cfg.perturb_steps, seed)
         success = False
         for _ in range(self.cfg.max_steps):
             states.append(np.asarray(unwrapped.get_state(), dtype=np.float64).ravel())
@@ -215,7 +250,9 @@ class EpisodeRunner:
                 raise CollectionError(f"the expert returned an action of shape {action.shape}; the "
                                       f"{self.cfg.task} env expects {self.action_shape}")
             actions.append(action)
-            obs, reward, terminated, truncated, info = env.step(action)
+            step_action = perturbation(action)
+            executed.append(step_action)
+            obs, reward, terminated, truncated, info = env.step(step_action)
             rewards.append(float(reward))
             success = bool(info.get("success", False))
             if success or terminated or truncated:
@@ -232,7 +269,8 @@ class EpisodeRunner:
         record = EpisodeRecord(
             actions=np.stack(actions), states=np.stack(states),
             obs={k: np.stack(v) for k, v in frames.items()}, model_file=model_file,
-            ep_meta=ep_meta, rewards=np.asarray(rewards, dtype=np.float32))
+            ep_meta=ep_meta, rewards=np.asarray(rewards, dtype=np.float32),
+            executed_actions=np.stack(executed) if perturbation.active else None)
         return record, dict(info)
 
     def collect_episode(self, index: int, parts_dir: Path) -> dict[str, Any]:
@@ -246,7 +284,9 @@ class EpisodeRunner:
                 self.failed_attempts += 1
                 continue
             record.ep_meta.update(task=cfg.task, variant=cfg.variant, episode_index=index, seed=seed,
-                                  attempt=attempt, expert_noise=cfg.noise, success=True)
+                                  attempt=attempt, expert_noise=cfg.noise, success=True,
+                                  **({"perturb": cfg.perturb, "perturb_steps": cfg.perturb_steps}
+                                     if cfg.perturb > 0 else {}))
             write_episode_file(part_path(parts_dir, index), record, self.env_args,
                                {**cfg.settings(), "episode_index": index}, cfg.compression)
             return {"index": index, "seed": seed, "attempt": attempt,
@@ -599,7 +639,7 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 1, seed: i
     """Collect ``episodes`` successful expert demos of ``task`` into ``out``; resume if interrupted.
 
     ``options`` are the other :class:`CollectConfig` fields (camera_size, render, horizon,
-    noise, max_attempts, compression, env_factory, expert_factory, progress). Returns ``out``.
+    noise, perturb, perturb_steps, max_attempts, compression, env_factory, expert_factory, progress). Returns ``out``.
     """
     cfg = CollectConfig(task=task, episodes=episodes, out=Path(out), workers=workers, seed=seed,
                         variant=variant, **options)
@@ -618,7 +658,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-size", type=int, default=128, help="square camera image side")
     parser.add_argument("--no-render", action="store_true", help="no images (low-dim observations only)")
     parser.add_argument("--horizon", type=int, default=None, help="override the task's episode length")
-    parser.add_argument("--noise", type=float, default=0.0, help="expert action noise")
+    parser.add_argument("--noise", type=float, default=0.0, help="expert action noise (recorded in the actions)")
+    parser.add_argument("--perturb", type=float, default=0.0,
+                        help="DART-style execution noise on the arm's translation (std, action units; "
+                             "the recorded actions stay the expert's own); e.g. 0.3")
+    parser.add_argument("--perturb-steps", type=float, default=10.0,
+                        help="correlation time of --perturb in control steps (default 10)")
     parser.add_argument("--object-coords", action="store_true",
                         help="also record every object's agent-view pixel coordinates (privileged; for sam2act)")
     parser.add_argument("--max-attempts", type=int, default=20,
@@ -637,7 +682,8 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         out = collect(args.task, args.episodes, args.out, workers=args.workers, seed=args.seed,
                       variant=args.variant, camera_size=args.camera_size, render=not args.no_render,
-                      horizon=args.horizon, noise=args.noise, object_coords=args.object_coords,
+                      horizon=args.horizon, noise=args.noise, perturb=args.perturb,
+                      perturb_steps=args.perturb_steps, object_coords=args.object_coords,
                       max_attempts=args.max_attempts,
                       compression=None if args.compression == "none" else args.compression,
                       env_factory=args.env_factory, expert_factory=args.expert_factory,

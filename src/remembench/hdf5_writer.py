@@ -8,6 +8,8 @@ Layout (docs/interfaces.md section 3)::
         actions           (N, Da) float32
         states            (N, S) float64
         rewards, dones    (N,) (robomimic's optional keys; cheap, and robomimic tools expect them)
+        executed_actions  (N, Da) float32, only in demos collected with execution perturbations: what
+                          the env was stepped with (``actions`` holds the expert's labels)
         obs/<key>         (N, ...) one dataset per observation key (images uint8 (N, H, W, 3))
 
 Every write goes to a temporary name in the destination folder and is moved into place with
@@ -80,6 +82,9 @@ class EpisodeRecord:
     model_file: str = ""
     ep_meta: dict[str, Any] = field(default_factory=dict)
     rewards: np.ndarray | None = None
+    # the actions the env was stepped with, where they differ from the recorded expert labels
+    # (collection with execution perturbations); replaying these from the reset reproduces ``states``
+    executed_actions: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.actions = np.asarray(self.actions, dtype=np.float32)
@@ -105,6 +110,11 @@ class EpisodeRecord:
         self.rewards = np.asarray(self.rewards, dtype=np.float32).reshape(-1)
         if self.rewards.shape[0] != n:
             raise DemoWriteError(f"rewards must have shape ({n},), got {self.rewards.shape}")
+        if self.executed_actions is not None:
+            self.executed_actions = np.asarray(self.executed_actions, dtype=np.float32)
+            if self.executed_actions.shape != self.actions.shape:
+                raise DemoWriteError(f"executed_actions must have the actions' shape {self.actions.shape}, "
+                                     f"got {self.executed_actions.shape}")
 
     @property
     def num_samples(self) -> int:
@@ -115,6 +125,8 @@ class EpisodeRecord:
         dones = np.zeros(self.num_samples, dtype=np.uint8)
         dones[-1] = 1
         out = {"actions": self.actions, "states": self.states, "rewards": self.rewards, "dones": dones}
+        if self.executed_actions is not None:
+            out["executed_actions"] = self.executed_actions
         out.update({f"obs/{k}": v for k, v in self.obs.items()})
         return out
 
