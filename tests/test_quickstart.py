@@ -43,15 +43,21 @@ def test_quickstart_smoke_end_to_end(tmp_path):
 
 
 def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
-    """prism experiment scaling at toy size: every n is trained (two at a time), evaluated and plotted."""
+    """prism experiment scaling at toy size: every n is trained (two at a time), evaluated and plotted;
+    with --perturb its demonstrations are collected with execution noise, into their own file."""
+    import h5py
+
     from prism.cli import main
 
     out = tmp_path / "scaling"
     toy = ["train.max_steps=3", "train.batch_size=2", "train.warmup_steps=1", "train.checkpoint_every=3",
            "model.d_model=32", "model.head_hidden=32", "data.memory_steps=8"]
     assert main(["experiment", "scaling", "--task", "CookMeat", "--n", "1", "4", "--episodes", "2", "--trials", "1",
-                 "--encoder", "patch4", "--out", str(out), *toy]) == 0
+                 "--encoder", "patch4", "--perturb", "0.1", "--out", str(out), *toy]) == 0
     data = json.loads((out / "results.json").read_text())
+    assert data["collect_perturb"] == 0.1
+    with h5py.File(out / "data" / "CookMeat-lite-perturb0.1.hdf5", "r") as f:
+        assert {"actions", "executed_actions"} <= set(f["data/demo_0"])
     assert [c["n"] for c in data["cells"]] == [1, 4]
     for c in data["cells"]:
         assert c["trials"] == 1 and c["reached_decision"] is not None
@@ -61,7 +67,7 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
     assert (out / "scaling.png").stat().st_size > 0
     with pytest.raises(ValueError, match="exceeds the training windows"):
         main(["experiment", "scaling", "--task", "CookMeat", "--n", "16", "--episodes", "2", "--trials", "1",
-              "--encoder", "patch4", "--out", str(out), *toy])
+              "--encoder", "patch4", "--perturb", "0.1", "--out", str(out), *toy])
 
 
 def test_category_table_pools_tasks_and_averages_categories():
