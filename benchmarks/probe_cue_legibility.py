@@ -93,7 +93,8 @@ def _ridge_predict(xtr: np.ndarray, ytr: np.ndarray, xte: np.ndarray, n_classes:
     xtr, xte = (xtr - mu) / sd, (xte - mu) / sd
     onehot = np.eye(n_classes)[ytr]
     gram = xtr @ xtr.T
-    alpha = np.linalg.solve(gram + ridge * np.trace(gram) / len(gram) * np.eye(len(gram)), onehot - onehot.mean(0))
+    reg = max(ridge * np.trace(gram) / len(gram), 1e-6)  # a constant training set has a zero Gram matrix
+    alpha = np.linalg.solve(gram + reg * np.eye(len(gram)), onehot - onehot.mean(0))
     return (xte @ (xtr.T @ alpha)).argmax(1)
 
 
@@ -116,19 +117,22 @@ def ridge_probe_accuracy(x: np.ndarray, y: np.ndarray, groups: np.ndarray, folds
         if not test.any() or test.all():
             continue
         xtr, ytr, gtr = x[~test], y_idx[~test], groups[~test]
-        inner = _fold_ids(gtr, min(folds, len(np.unique(gtr))))
-        scores = []
-        for ridge in RIDGES:
-            p = np.full_like(ytr, -1)
-            for j in np.unique(inner):
-                m = inner == j
-                p[m] = _ridge_predict(xtr[~m], ytr[~m], xtr[m], len(classes), ridge)
-            scores.append(_balanced(p, ytr, len(classes)))
-        pred[test] = _ridge_predict(xtr, ytr, x[test], len(classes), RIDGES[int(np.argmax(scores))])
+        best = 1.0  # too few training demos to choose: a middle ridge
+        if len(np.unique(gtr)) >= 2:
+            inner = _fold_ids(gtr, min(3, len(np.unique(gtr))))  # 3 inner folds: the ridge choice needs no more
+            scores = []
+            for ridge in RIDGES:
+                p = np.full_like(ytr, -1)
+                for j in np.unique(inner):
+                    m = inner == j
+                    p[m] = _ridge_predict(xtr[~m], ytr[~m], xtr[m], len(classes), ridge)
+                scores.append(_balanced(p, ytr, len(classes)))
+            best = RIDGES[int(np.argmax(scores))]
+        pred[test] = _ridge_predict(xtr, ytr, x[test], len(classes), best)
     return _balanced(pred, y_idx, len(classes))
 
 
-def probe(dataset: Path, encoder_id: str, every: int = 2, max_demos: int | None = None,
+def probe(dataset: Path, encoder_id: str, every: int = 4, max_demos: int | None = None,
           noise: float = FEATURE_NOISE) -> dict:
     import remembench
     from prism.data.features import open_feature_cache
@@ -179,7 +183,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("datasets", type=Path, nargs="+", help="demonstration files with a feature cache for --encoder")
     p.add_argument("--encoder", default="patch4", help="encoder id of the feature cache (built if missing)")
-    p.add_argument("--every", type=int, default=2, help="probe every Nth labelled step")
+    p.add_argument("--every", type=int, default=4, help="probe every Nth labelled step")
     p.add_argument("--noise", type=float, default=FEATURE_NOISE,
                    help="std of the Gaussian noise added to the features (feature units; patch encoders: pixels)")
     p.add_argument("--max-demos", type=int, default=None)
