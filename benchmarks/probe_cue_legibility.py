@@ -137,7 +137,7 @@ def probe(dataset: Path, encoder_id: str, every: int = 4, max_demos: int | None 
     import remembench
     from prism.data.features import open_feature_cache
 
-    cache = open_feature_cache(dataset, encoder_id, log=None)
+    cache = open_feature_cache(dataset, encoder_id, rebuild=True, log=None)  # built or refreshed as needed
     with h5py.File(dataset, "r") as f:
         demos = sorted(f["data"].keys(), key=lambda k: int(k.split("_")[1]))[:max_demos]
         meta0 = json.loads(f["data"][demos[0]].attrs["ep_meta"])

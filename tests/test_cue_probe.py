@@ -98,3 +98,31 @@ def test_probe_end_to_end_on_collected_demos(tmp_path):
         assert row["demos"] == 3 and row["samples"] >= 3
         scores = [v for k, v in row.items() if k not in ("samples", "demos")]
         assert len(scores) == 3 and all(np.isnan(s) or 0.0 <= s <= 1.0 for s in scores)
+
+
+def test_retrieveoil_layout_probe_reads_a_painted_layout(tmp_path):
+    """The frame-level RetrieveOil probe: a layout written into the pixels is read on held-out demos."""
+    from _features_helpers import write_demo_file
+
+    spec2 = importlib.util.spec_from_file_location(
+        "probe_retrieveoil_layout", Path(__file__).parents[1] / "benchmarks" / "probe_retrieveoil_layout.py")
+    layout_probe = importlib.util.module_from_spec(spec2)
+    spec2.loader.exec_module(layout_probe)
+    path = write_demo_file(tmp_path / "ro.hdf5", lengths=(20,) * 15, image_size=16)
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "r+") as f:
+        for d in f["data"]:
+            order = rng.permutation(3)
+            g = f["data"][d]
+            g.attrs["ep_meta"] = json.dumps({"task": "RetrieveOil", "params": {
+                "layout": {str(k): layout_probe.BOTTLES[int(b)] for k, b in enumerate(order)}}})
+            olive_drawer = int(np.flatnonzero(order == 0)[0])
+            img = rng.integers(0, 40, g["obs/robot0_agentview_center_image"].shape).astype(np.uint8)
+            img[..., olive_drawer] += 150  # the olive oil's drawer tints the image (one colour per drawer)
+            g["obs/robot0_agentview_center_image"][...] = img
+    r = layout_probe.layout_probe(path, "patch4")
+    assert r["accuracy"]["robot0_agentview_center"]["olive oil"] > 0.9
+    with h5py.File(path, "r+") as f:
+        f["data/demo_0"].attrs["ep_meta"] = json.dumps({"task": "CookMeat", "params": {}})
+    with pytest.raises(ValueError, match="not RetrieveOil"):
+        layout_probe.layout_probe(path, "patch4")
