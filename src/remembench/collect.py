@@ -661,7 +661,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise", type=float, default=0.0, help="expert action noise (recorded in the actions)")
     parser.add_argument("--perturb", type=float, default=0.0,
                         help="DART-style execution noise on the arm's translation (std, action units; "
-                             "the recorded actions stay the expert's own); e.g. 0.3")
+                             "the recorded actions stay the expert's own); e.g. 0.15, as in the README's grid")
     parser.add_argument("--perturb-steps", type=float, default=10.0,
                         help="correlation time of --perturb in control steps (default 10)")
     parser.add_argument("--object-coords", action="store_true",
