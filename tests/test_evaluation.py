@@ -79,6 +79,71 @@ def test_chunks_execute_memory_stride_actions_per_call():
     assert len(calls) == 2  # one wave of 3 envs, 4 control steps, a call every 2 steps
 
 
+class ScriptedChunks(torch.nn.Module):
+    """Returns chunk k (k = call count) with action[j] = 10 * k + j in every dimension."""
+
+    def __init__(self, chunk_size=4, action_dim=2):
+        super().__init__()
+        self.config = SimpleNamespace(chunk_size=chunk_size)
+        self.action_dim = action_dim
+
+    def reset(self, batch_size=1):
+        self.calls = 0
+        self.seen_prev = []
+
+    def select_action(self, obs):
+        self.seen_prev.append(obs.get("action"))
+        b = obs["observation.state"].shape[0]
+        k, self.calls = self.calls, self.calls + 1
+        steps = 10.0 * k + torch.arange(self.config.chunk_size, dtype=torch.float32)
+        return steps[None, :, None].expand(b, -1, self.action_dim).clone()
+
+
+def _act(agent, n_calls, batch=2):
+    obs = [{"robot0_proprio": np.zeros(3, np.float32)} for _ in range(batch)]
+    agent.reset(batch)
+    return [agent.act(obs, [{}] * batch) for _ in range(n_calls)]
+
+
+def test_without_ensembling_each_chunk_runs_its_first_stride_actions():
+    policy = ScriptedChunks(chunk_size=4)
+    out = _act(PolicyAgent(policy, adapter, memory_stride=2), 3)
+    assert [a[0, :, 0].tolist() for a in out] == [[0, 1], [10, 11], [20, 21]]
+    assert policy.seen_prev[1][0, 0].item() == 0 and policy.seen_prev[2][0, 0].item() == 10
+
+
+@pytest.mark.parametrize("m", [0.0, 0.5])
+def test_temporal_ensemble_averages_the_overlapping_predictions(m):
+    # chunk 6, stride 2: step t is predicted by up to 3 chunks (oldest first: i = 0, 1, 2)
+    policy = ScriptedChunks(chunk_size=6)
+    out = _act(PolicyAgent(policy, adapter, memory_stride=2, temporal_ensemble=m), 4)
+    w = np.exp(-m * np.arange(3))
+    # call 0: only chunk 0 -> [0, 1]; call 1: chunk 0's [2, 3] and chunk 1's [10, 11]
+    np.testing.assert_allclose(out[0][0, :, 0], [0, 1], rtol=1e-6)
+    np.testing.assert_allclose(out[1][0, :, 0], (w[0] * np.array([2, 3]) + w[1] * np.array([10, 11])) / w[:2].sum(),
+                               rtol=1e-6)
+    # call 3: chunks 1, 2, 3 predict it (chunk 0 has run out)
+    expect = (w[0] * np.array([14, 15]) + w[1] * np.array([22, 23]) + w[2] * np.array([30, 31])) / w.sum()
+    np.testing.assert_allclose(out[3][1, :, 1], expect, rtol=1e-6)
+    # the action fed back is the one executed, not the newest chunk's first
+    np.testing.assert_allclose(policy.seen_prev[2][0, 0].item(), out[1][0, 0, 0], rtol=1e-6)
+
+
+def test_temporal_ensemble_restarts_after_reset_and_rejects_nan():
+    agent = PolicyAgent(ScriptedChunks(chunk_size=4), adapter, memory_stride=2, temporal_ensemble=0.0)
+    _act(agent, 2)
+    first_after_reset = _act(agent, 1)[0]
+    assert first_after_reset[0, :, 0].tolist() == [0, 1]  # no prediction carried over from the last episode
+    with pytest.raises(ValueError, match="temporal_ensemble"):
+        PolicyAgent(ScriptedChunks(), adapter, memory_stride=2, temporal_ensemble=float("nan"))
+
+
+def test_ensembled_rollouts_still_solve_the_cue_task():
+    res = run_rollouts(PolicyAgent(CueMemoryPolicy(True), adapter, memory_stride=2, temporal_ensemble=0.0),
+                       cfg(trials=3), progress=False)
+    assert res.success_rate == 1.0
+
+
 def test_crashed_env_is_reported_and_retried(tmp_path):
     marker = tmp_path / "crashed"
     c = cfg(trials=3, env_kwargs={"crash_seed": EVAL_SEED_BASE + 1, "crash_marker": str(marker)})

@@ -102,14 +102,15 @@ class Checkpoint:
 
 
 def evaluate_checkpoint(ckpt: Checkpoint, cfg: RolloutConfig, device: str = "cpu", progress: bool = True,
-                        threads: int = 1) -> RolloutResult:
+                        threads: int = 1, temporal_ensemble: float | None = None) -> RolloutResult:
     """Closed-loop rollouts of a checkpoint. The thread count is fixed because closed loops amplify
     float-level differences: the same seeds then give the same trials on the same machine."""
     import torch
 
     torch.set_num_threads(threads)
     cfg = dataclasses.replace(cfg, env_kwargs={**ckpt.env_options(), **cfg.env_kwargs})
-    agent = PolicyAgent(ckpt.policy, ckpt.adapter, memory_stride=ckpt.memory_stride, device=device)
+    agent = PolicyAgent(ckpt.policy, ckpt.adapter, memory_stride=ckpt.memory_stride, device=device,
+                        temporal_ensemble=temporal_ensemble)
     return run_rollouts(agent, cfg, progress=progress)
 
 
@@ -145,6 +146,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera-size", type=int, default=128)
     p.add_argument("--memory-stride", type=int, help="override the training data's memory stride")
     p.add_argument("--retries", type=int, default=2, help="retries of a trial whose environment crashed")
+    p.add_argument("--temporal-ensemble", type=float, metavar="M",
+                   help="execute a weighted mean of the overlapping chunks' predictions for each step, weights "
+                        "exp(-M * i), i = 0 the oldest (ACT's temporal ensembling; 0: plain mean); default off")
     p.add_argument("--device", default="cpu")
     p.add_argument("--allow-other-task", action="store_true", help="evaluate on a task the checkpoint was not trained on")
 
@@ -171,8 +175,9 @@ def run(args: argparse.Namespace) -> int:
         cfg = RolloutConfig(task=t, variant=args.variant, trials=args.trials, seeds=tuple(args.seeds),
                             num_envs=args.num_envs, video_trials=args.videos, retries=args.retries,
                             camera_size=args.camera_size)
-        results.append(evaluate_checkpoint(ckpt, cfg, args.device))
-    data = write_report(results, out_dir, args.json, ckpt.policy.name, str(ckpt.path), ckpt.memory_stride)
+        results.append(evaluate_checkpoint(ckpt, cfg, args.device, temporal_ensemble=args.temporal_ensemble))
+    data = write_report(results, out_dir, args.json, ckpt.policy.name, str(ckpt.path), ckpt.memory_stride,
+                        extra={"temporal_ensemble": args.temporal_ensemble})
     print(data["markdown"])
     print(f"wrote {args.json}")
     return 0

@@ -27,6 +27,11 @@ def _cell_row(policy: str, task: str, policy_dir, result: dict, seed: int, secon
             "seconds_train": seconds_train, "seconds_eval": seconds_eval, **(extra or {})}
 
 
+def _eval_folder(temporal_ensemble: float | None) -> str:
+    """A run's evaluation folder: one per execution setting, so a second setting never overwrites the first."""
+    return "eval" if temporal_ensemble is None else f"eval-te{temporal_ensemble:g}"
+
+
 def category_rows(cells: list[dict]) -> dict[str, dict[str, dict]]:
     """policy -> category -> pooled {successes, trials, success}; plus an 'average' over categories."""
     from .evaluate import task_category
@@ -78,7 +83,7 @@ def task_markdown(cells: list[dict]) -> str:
 def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path, *, episodes: int, trials: int,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
-             train_processes: int = 2, perturb: float = 0.0) -> dict:
+             train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None) -> dict:
     from .pipeline import evaluate_policy, needs_object_coords, prepare_data, run_config_for, train_in_parallel
 
     cells = []
@@ -91,8 +96,10 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
                                                     overrides=list(overrides), encoder_id=encoder_id, seed=seed)
                                      for policy, seed, name in runs], processes=train_processes)
         for (policy, seed, name), (policy_dir, seconds_train) in zip(runs, trained):
-            result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir, out / "runs" / name / "eval",
-                                                   trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=1)
+            result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
+                                                   out / "runs" / name / _eval_folder(temporal_ensemble),
+                                                   trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=1,
+                                                   temporal_ensemble=temporal_ensemble)
             cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval))
             print(f"{name}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
             write_json(out / "results.json", {"cells": cells})
@@ -101,7 +108,8 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     (out / "table.md").write_text(md)
     data = {"cells": cells, "categories": table, "markdown": md, "tasks": tasks, "policies": policies,
             "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
-            "variant": variant, "recipe": recipe, "overrides": list(overrides), "collect_perturb": perturb}
+            "variant": variant, "recipe": recipe, "overrides": list(overrides), "collect_perturb": perturb,
+            "temporal_ensemble": temporal_ensemble}
     write_json(out / "results.json", data)
     print(md)
     return data
@@ -110,7 +118,8 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
 def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism", seeds: list[int] = (0,),
                 episodes: int, trials: int, eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2,
                 num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
-                encoder_id: str = "patch4", train_processes: int = 2, perturb: float = 0.0) -> dict:
+                encoder_id: str = "patch4", train_processes: int = 2, perturb: float = 0.0,
+                temporal_ensemble: float | None = None) -> dict:
     from .pipeline import evaluate_policy, needs_object_coords, prepare_data, run_config_for, train_in_parallel
 
     dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id,
@@ -127,14 +136,16 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
     trained = train_in_parallel(configs, processes=train_processes)
     cells = []
     for (n, seed, name), (policy_dir, seconds_train) in zip(runs, trained):
-        result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir, out / "runs" / name / "eval",
-                                               trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=0)
+        result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
+                                               out / "runs" / name / _eval_folder(temporal_ensemble),
+                                               trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=0,
+                                               temporal_ensemble=temporal_ensemble)
         cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval, {"n": n}))
         print(f"n={n} seed={seed}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
         write_json(out / "results.json", {"cells": cells})
     data = {"task": task, "variant": variant, "policy": policy, "cells": cells, "memory_steps": memory,
             "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
-            "collect_perturb": perturb}
+            "collect_perturb": perturb, "temporal_ensemble": temporal_ensemble}
     write_json(out / "results.json", data)
     plot_scaling(cells, out / "scaling.png", f"{policy} on {task}-{variant}")
     return data
@@ -182,6 +193,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_argument("--perturb", type=float, default=0.0,
                         help="collect the demonstrations with DART-style execution noise of this std "
                              "(remembench collect --perturb; its own data file)")
+    common.add_argument("--temporal-ensemble", type=float, metavar="M",
+                        help="evaluate with ACT-style temporal ensembling of overlapping chunks (prism eval "
+                             "--temporal-ensemble); default off")
     common.add_argument("--out", type=Path, required=True)
     common.add_argument("overrides", nargs="*", help="training overrides for every cell, e.g. train.max_steps=300")
     g = sub.add_parser("grid", parents=[common], help="tasks x policies x seeds, category table")
@@ -196,7 +210,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     common = dict(episodes=args.episodes, trials=args.trials, eval_seeds=tuple(args.eval_seeds), variant=args.variant,
                   workers=args.workers, num_envs=args.num_envs, recipe=args.recipe, overrides=args.overrides,
-                  encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb)
+                  encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb,
+                  temporal_ensemble=args.temporal_ensemble)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.experiment == "grid":
         run_grid(args.tasks, args.policies, args.seeds, args.out, **common)

@@ -104,7 +104,8 @@ def _last_logged_step(path: Path) -> int:
 
 
 def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path, eval_dir: Path, *, trials: int = 20,
-                    eval_seeds: tuple[int, ...] = (0,), num_envs: int = 2, videos: int = 1) -> tuple[dict, float]:
+                    eval_seeds: tuple[int, ...] = (0,), num_envs: int = 2, videos: int = 1,
+                    temporal_ensemble: float | None = None) -> tuple[dict, float]:
     """Closed-loop evaluation of a trained policy; a finished evaluation with the same settings is
     read back instead of rerun. Returns (RolloutResult.to_dict(), seconds)."""
     from .evaluate import Checkpoint, evaluate_checkpoint, write_report
@@ -114,6 +115,8 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path, eval
     result_file = eval_dir / "eval.json"
     settings = {"checkpoint": str(policy_dir), "task": task, "variant": variant, "trials": trials,
                 "eval_seeds": list(eval_seeds)}
+    if temporal_ensemble is not None:  # absent when off, so evaluations saved before the option still match
+        settings["temporal_ensemble"] = temporal_ensemble
     t0 = time.perf_counter()
     if result_file.exists():
         saved = json.loads(result_file.read_text())
@@ -124,7 +127,7 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path, eval
     ckpt.check_layout(task, variant, 128)
     cfg = RolloutConfig(task=task, variant=variant, trials=trials, seeds=eval_seeds, num_envs=num_envs,
                         video_trials=videos)
-    rollout = evaluate_checkpoint(ckpt, cfg)
+    rollout = evaluate_checkpoint(ckpt, cfg, temporal_ensemble=temporal_ensemble)
     write_report([rollout], eval_dir, result_file, policy, str(policy_dir), ckpt.memory_stride,
                  extra={"settings": settings})
     return rollout.to_dict(), time.perf_counter() - t0

@@ -5,6 +5,7 @@ Both go through the same runner, so a rollout of the expert checks the evaluator
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -28,12 +29,17 @@ class PolicyAgent:
     (``observation.state``, ``observation.features.<cam>`` or images, ``task``), exactly as the
     training data was built. The first action of each executed chunk is fed back as
     ``obs["action"]`` at the next call (the action executed at the previous memory step).
+
+    ``temporal_ensemble=m`` (ACT's temporal ensembling) executes, at each step, a weighted mean of
+    every prediction made for it: with chunk_size H and stride s, up to H // s overlapping chunks,
+    weighted ``exp(-m * i)`` with i = 0 the oldest (m = 0: a plain mean; m > 0 trusts the older
+    plan more). ``None`` executes each new chunk's first ``s`` actions as predicted.
     """
 
     kind = "policy"
 
     def __init__(self, policy, adapter: Callable[[Sequence[dict]], dict], memory_stride: int = 1,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", temporal_ensemble: float | None = None):
         self.policy = policy.eval().to(device)
         self.adapter = adapter
         self.stride = memory_stride
@@ -41,12 +47,17 @@ class PolicyAgent:
         if memory_stride > policy.config.chunk_size:
             raise ValueError(f"memory_stride ({memory_stride}) exceeds the policy's chunk_size "
                              f"({policy.config.chunk_size}): a chunk must cover the steps between calls")
+        if temporal_ensemble is not None and not math.isfinite(temporal_ensemble):
+            raise ValueError(f"temporal_ensemble must be a finite number or None, got {temporal_ensemble}")
+        self.temporal_ensemble = temporal_ensemble
         self._prev: torch.Tensor | None = None
+        self._pending: list[torch.Tensor] = []  # earlier chunks' predictions for the coming steps, oldest first
         self.gate_trace: list[np.ndarray] = []
 
     def reset(self, num_envs: int) -> None:
         self.policy.reset(num_envs)
         self._prev = None
+        self._pending = []
         self.gate_trace = []
 
     @torch.no_grad()
@@ -59,8 +70,15 @@ class PolicyAgent:
         gate = mean_gate(self.policy)
         if gate is not None:
             self.gate_trace.append(gate.cpu().numpy())
-        self._prev = chunk[:, 0]
-        return chunk[:, : self.stride].cpu().numpy()
+        executed = chunk[:, : self.stride]
+        if self.temporal_ensemble is not None:
+            preds = self._pending + [chunk]
+            w = torch.exp(-self.temporal_ensemble * torch.arange(len(preds), dtype=chunk.dtype, device=chunk.device))
+            executed = sum(wi * p[:, : self.stride] for wi, p in zip(w, preds)) / w.sum()
+            # a chunk still predicts the steps after the next call if it has a full stride left beyond this one
+            self._pending = [p[:, self.stride:] for p in preds if p.shape[1] >= 2 * self.stride]
+        self._prev = executed[:, 0]
+        return executed.cpu().numpy()
 
 
 class ExpertAgent:
