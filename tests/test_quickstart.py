@@ -69,6 +69,28 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
         main(["experiment", "scaling", "--task", "CookMeat", "--n", "16", "--episodes", "2", "--trials", "1",
               "--encoder", "patch4", "--perturb", "0.1", "--out", str(out), *toy])
 
+    # --data-from: a second experiment trains on the first one's demonstrations, untouched
+    demo_file = out / "data" / "CookMeat-lite-perturb0.1.hdf5"
+    before = demo_file.stat().st_mtime_ns
+    reuse = tmp_path / "reuse"
+    assert main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2",
+                 "--trials", "1", "--perturb", "0.1", "--data-from", str(out / "data"), "--out", str(reuse),
+                 *toy]) == 0
+    grid = json.loads((reuse / "results.json").read_text())
+    assert grid["data_dir"] == str(out / "data") and not (reuse / "data").exists()
+    assert demo_file.stat().st_mtime_ns == before
+    import yaml
+
+    trained_on = yaml.safe_load((reuse / "runs" / "CookMeat-lite-prism-seed0" / "config.yaml").read_text())
+    assert trained_on["data"]["path"] == str(demo_file)
+    # a folder without the file (here: another --perturb) is refused before any work starts
+    with pytest.raises(FileNotFoundError, match="lacks CookMeat-lite-perturb0.2.hdf5"):
+        main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2", "--perturb", "0.2",
+              "--data-from", str(out / "data"), "--out", str(tmp_path / "bad"), *toy])
+    with pytest.raises(FileNotFoundError, match="no such folder"):
+        main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2",
+              "--data-from", str(tmp_path / "nowhere"), "--out", str(tmp_path / "bad"), *toy])
+
 
 def test_category_table_pools_tasks_and_averages_categories():
     cells = [

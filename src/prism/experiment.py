@@ -80,16 +80,41 @@ def task_markdown(cells: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _data_dir(out: Path, data_from: Path | None, tasks: list[str], variant: str, *, object_coords: bool,
+              perturb: float) -> Path:
+    """``OUT/data``, or ``--data-from DIR`` once every task's file is found there (a mistyped
+    folder must not start a fresh collection somewhere else)."""
+    from .pipeline import dataset_path
+
+    if data_from is None:
+        return out / "data"
+    if not Path(data_from).is_dir():
+        raise FileNotFoundError(f"--data-from {data_from}: no such folder; give an earlier experiment's OUT/data "
+                                "folder, or drop --data-from to collect into OUT/data")
+    missing = [dataset_path(t, variant, data_from, object_coords=object_coords, perturb=perturb).name
+               for t in tasks
+               if not dataset_path(t, variant, data_from, object_coords=object_coords, perturb=perturb).exists()]
+    if missing:
+        found = sorted(p.name for p in Path(data_from).glob("*.hdf5")) or ["no .hdf5 files"]
+        raise FileNotFoundError(f"--data-from {data_from} lacks {', '.join(missing)} (found: {', '.join(found)}); "
+                                "the file name carries the variant and --perturb, so pass the same ones as the "
+                                "run that collected it, or drop --data-from to collect into OUT/data")
+    return Path(data_from)
+
+
 def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path, *, episodes: int, trials: int,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
-             train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None) -> dict:
+             train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None,
+             data_from: Path | None = None) -> dict:
     from .pipeline import evaluate_policy, needs_object_coords, prepare_data, run_config_for, train_in_parallel
 
+    data_dir = _data_dir(out, data_from, tasks, variant, object_coords=needs_object_coords(policies),
+                         perturb=perturb)
     cells = []
     for task in tasks:
         # one dataset per task for every policy; with object coordinates if any policy reads them
-        dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id,
+        dataset = prepare_data(task, variant, episodes, data_dir, workers=workers, encoder_id=encoder_id,
                                object_coords=needs_object_coords(policies), perturb=perturb)
         runs = [(policy, seed, f"{task}-{variant}-{policy}-seed{seed}") for policy in policies for seed in seeds]
         trained = train_in_parallel([run_config_for(policy, dataset, out / "runs", name, recipe=recipe,
@@ -109,7 +134,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     data = {"cells": cells, "categories": table, "markdown": md, "tasks": tasks, "policies": policies,
             "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "variant": variant, "recipe": recipe, "overrides": list(overrides), "collect_perturb": perturb,
-            "temporal_ensemble": temporal_ensemble}
+            "temporal_ensemble": temporal_ensemble, "data_dir": str(data_dir)}
     write_json(out / "results.json", data)
     print(md)
     return data
@@ -119,10 +144,12 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
                 episodes: int, trials: int, eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2,
                 num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
                 encoder_id: str = "patch4", train_processes: int = 2, perturb: float = 0.0,
-                temporal_ensemble: float | None = None) -> dict:
+                temporal_ensemble: float | None = None, data_from: Path | None = None) -> dict:
     from .pipeline import evaluate_policy, needs_object_coords, prepare_data, run_config_for, train_in_parallel
 
-    dataset = prepare_data(task, variant, episodes, out / "data", workers=workers, encoder_id=encoder_id,
+    data_dir = _data_dir(out, data_from, [task], variant, object_coords=needs_object_coords([policy]),
+                         perturb=perturb)
+    dataset = prepare_data(task, variant, episodes, data_dir, workers=workers, encoder_id=encoder_id,
                            object_coords=needs_object_coords([policy]), perturb=perturb)
     runs = [(n, seed, f"{task}-{variant}-{policy}-n{n}-seed{seed}") for n in memory for seed in seeds]
     configs = [run_config_for(policy, dataset, out / "runs", name, recipe=recipe, seed=seed,
@@ -145,7 +172,7 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
         write_json(out / "results.json", {"cells": cells})
     data = {"task": task, "variant": variant, "policy": policy, "cells": cells, "memory_steps": memory,
             "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
-            "collect_perturb": perturb, "temporal_ensemble": temporal_ensemble}
+            "collect_perturb": perturb, "temporal_ensemble": temporal_ensemble, "data_dir": str(data_dir)}
     write_json(out / "results.json", data)
     plot_scaling(cells, out / "scaling.png", f"{policy} on {task}-{variant}")
     return data
@@ -197,6 +224,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         help="evaluate with ACT-style temporal ensembling of overlapping chunks (prism eval "
                              "--temporal-ensemble); default off")
     common.add_argument("--out", type=Path, required=True)
+    common.add_argument("--data-from", type=Path, metavar="DIR",
+                        help="reuse the demonstrations (and feature caches) in DIR, e.g. another experiment's "
+                             "OUT/data, instead of collecting into OUT/data; each task's file must be there "
+                             "(the same name, so the same variant and --perturb), its settings are checked, "
+                             "and a partial file is completed in place")
     common.add_argument("overrides", nargs="*", help="training overrides for every cell, e.g. train.max_steps=300")
     g = sub.add_parser("grid", parents=[common], help="tasks x policies x seeds, category table")
     g.add_argument("--tasks", nargs="+", required=True)
@@ -211,7 +243,7 @@ def run(args: argparse.Namespace) -> int:
     common = dict(episodes=args.episodes, trials=args.trials, eval_seeds=tuple(args.eval_seeds), variant=args.variant,
                   workers=args.workers, num_envs=args.num_envs, recipe=args.recipe, overrides=args.overrides,
                   encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb,
-                  temporal_ensemble=args.temporal_ensemble)
+                  temporal_ensemble=args.temporal_ensemble, data_from=args.data_from)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.experiment == "grid":
         run_grid(args.tasks, args.policies, args.seeds, args.out, **common)

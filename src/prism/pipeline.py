@@ -25,18 +25,25 @@ def needs_object_coords(policies) -> bool:
     return any(reads_object_coords(p) for p in policies)
 
 
+def dataset_path(task: str, variant: str, out_dir: Path, *, object_coords: bool = False,
+                 perturb: float = 0.0) -> Path:
+    """Where the pipeline keeps one task's demonstrations: settings that change the recording
+    (object coordinates, execution noise) get their own file, as a resumed collection must keep
+    its settings."""
+    suffix = ("-coords" if object_coords else "") + (f"-perturb{perturb:g}" if perturb > 0 else "")
+    return Path(out_dir) / f"{task}-{variant}{suffix}.hdf5"
+
+
 def prepare_data(task: str, variant: str, episodes: int, out_dir: Path, *, workers: int = 2, seed: int = 0,
                  encoder_id: str = "patch4", object_coords: bool = False, perturb: float = 0.0) -> Path:
     """Collect ``episodes`` expert demonstrations (resumable) and build their feature cache.
     ``object_coords``: also record the objects' agent-view pixel coordinates (for sam2act);
-    ``perturb``: DART-style execution noise (``remembench collect --perturb``). Either goes to its
-    own file, as a resumed collection must keep its settings."""
+    ``perturb``: DART-style execution noise (``remembench collect --perturb``)."""
     from remembench.collect import collect
 
     from .data.features import open_feature_cache
 
-    suffix = ("-coords" if object_coords else "") + (f"-perturb{perturb:g}" if perturb > 0 else "")
-    dataset = Path(out_dir) / f"{task}-{variant}{suffix}.hdf5"
+    dataset = dataset_path(task, variant, out_dir, object_coords=object_coords, perturb=perturb)
     collect(task, episodes, dataset, workers=workers, seed=seed, variant=variant, object_coords=object_coords,
             perturb=perturb)
     open_feature_cache(dataset, encoder_id, rebuild=True).close()  # reused while it matches
