@@ -91,9 +91,8 @@ def _data_dir(out: Path, data_from: Path | None, tasks: list[str], variant: str,
     if not Path(data_from).is_dir():
         raise FileNotFoundError(f"--data-from {data_from}: no such folder; give an earlier experiment's OUT/data "
                                 "folder, or drop --data-from to collect into OUT/data")
-    missing = [dataset_path(t, variant, data_from, object_coords=object_coords, perturb=perturb).name
-               for t in tasks
-               if not dataset_path(t, variant, data_from, object_coords=object_coords, perturb=perturb).exists()]
+    files = [dataset_path(t, variant, data_from, object_coords=object_coords, perturb=perturb) for t in tasks]
+    missing = [f.name for f in files if not f.exists()]
     if missing:
         found = sorted(p.name for p in Path(data_from).glob("*.hdf5")) or ["no .hdf5 files"]
         raise FileNotFoundError(f"--data-from {data_from} lacks {', '.join(missing)} (found: {', '.join(found)}); "
