@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+import yaml
 
 from prism.experiment import category_markdown, category_rows, task_markdown
 
@@ -79,8 +80,6 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
     grid = json.loads((reuse / "results.json").read_text())
     assert grid["data_dir"] == str(out / "data") and not (reuse / "data").exists()
     assert demo_file.stat().st_mtime_ns == before
-    import yaml
-
     trained_on = yaml.safe_load((reuse / "runs" / "CookMeat-lite-prism-seed0" / "config.yaml").read_text())
     assert trained_on["data"]["path"] == str(demo_file)
     # a folder without the file (here: another --perturb) is refused before any work starts

@@ -108,13 +108,13 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
              data_from: Path | None = None) -> dict:
     from .pipeline import evaluate_policy, needs_object_coords, prepare_data, run_config_for, train_in_parallel
 
-    data_dir = _data_dir(out, data_from, tasks, variant, object_coords=needs_object_coords(policies),
-                         perturb=perturb)
+    # one dataset per task for every policy; with object coordinates if any policy reads them
+    coords = needs_object_coords(policies)
+    data_dir = _data_dir(out, data_from, tasks, variant, object_coords=coords, perturb=perturb)
     cells = []
     for task in tasks:
-        # one dataset per task for every policy; with object coordinates if any policy reads them
         dataset = prepare_data(task, variant, episodes, data_dir, workers=workers, encoder_id=encoder_id,
-                               object_coords=needs_object_coords(policies), perturb=perturb)
+                               object_coords=coords, perturb=perturb)
         runs = [(policy, seed, f"{task}-{variant}-{policy}-seed{seed}") for policy in policies for seed in seeds]
         trained = train_in_parallel([run_config_for(policy, dataset, out / "runs", name, recipe=recipe,
                                                     overrides=list(overrides), encoder_id=encoder_id, seed=seed)
@@ -146,10 +146,10 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
                 temporal_ensemble: float | None = None, data_from: Path | None = None) -> dict:
     from .pipeline import evaluate_policy, needs_object_coords, prepare_data, run_config_for, train_in_parallel
 
-    data_dir = _data_dir(out, data_from, [task], variant, object_coords=needs_object_coords([policy]),
-                         perturb=perturb)
+    coords = needs_object_coords([policy])
+    data_dir = _data_dir(out, data_from, [task], variant, object_coords=coords, perturb=perturb)
     dataset = prepare_data(task, variant, episodes, data_dir, workers=workers, encoder_id=encoder_id,
-                           object_coords=needs_object_coords([policy]), perturb=perturb)
+                           object_coords=coords, perturb=perturb)
     runs = [(n, seed, f"{task}-{variant}-{policy}-n{n}-seed{seed}") for n in memory for seed in seeds]
     configs = [run_config_for(policy, dataset, out / "runs", name, recipe=recipe, seed=seed,
                               overrides=[*overrides, f"model.memory_steps={n}"], encoder_id=encoder_id)
