@@ -41,6 +41,21 @@ def test_quickstart_smoke_end_to_end(tmp_path):
     again = json.loads((out / "result.json").read_text())
     assert again["policies"] == result["policies"]
     assert again["timings_s"]["eval_prism_s"] == 0.0
+    # --data-from: another training seed on the same demonstrations and cache, collected nowhere else
+    demo_file = out / "data" / "CookMeat-lite.hdf5"
+    before = demo_file.stat().st_mtime_ns
+    other = tmp_path / "qs_seed1"
+    assert main(["quickstart", "--smoke", "--task", "CookMeat", "--trials", "1", "--eval-seeds", "3", "--steps", "6",
+                 "--data-from", str(out / "data"), "--out", str(other), "seed=1"]) == 0
+    reused = json.loads((other / "result.json").read_text())
+    assert reused["data_dir"] == str(out / "data") and not (other / "data").exists()
+    assert demo_file.stat().st_mtime_ns == before
+    assert reused["eval_seeds"] == [3] and reused["policies"]["prism"]["trials"] == 1
+    trained = yaml.safe_load((other / "runs" / "prism" / "config.yaml").read_text())
+    assert trained["seed"] == 1 and trained["train"]["max_steps"] == 6
+    with pytest.raises(FileNotFoundError, match="lacks WashAndReturnToContainer-lite.hdf5"):
+        main(["quickstart", "--smoke", "--data-from", str(out / "data"), "--out", str(tmp_path / "bad")])
+    assert not (tmp_path / "bad").exists()
 
 
 def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
@@ -89,6 +104,7 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such folder"):
         main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2",
               "--data-from", str(tmp_path / "nowhere"), "--out", str(tmp_path / "bad"), *toy])
+    assert not (tmp_path / "bad").exists()  # refused before anything is written
 
 
 def test_category_table_pools_tasks_and_averages_categories():

@@ -439,6 +439,66 @@ def test_resume_after_sigkill_gives_the_same_weights(tmp_path):
     assert all(torch.equal(final[k], reference[k]) for k in reference)
 
 
+def _children(pid: int, marker: str) -> list[int]:
+    """PIDs of ``pid``'s child processes whose command line contains ``marker`` (Linux /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if int(fields[1]) == pid and marker in cmdline:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (an exited orphan may wait for a container's init to reap it)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads child processes from Linux /proc")
+def test_parallel_training_children_stop_when_their_parent_is_killed(tmp_path):
+    """`kill` on a quickstart or experiment (not Ctrl-C, which reaches the whole group) must not leave
+    its training processes running: each checkpoints the step it reached and exits."""
+    configs = []
+    for name in ("a", "b"):
+        cfg = tiny_config(tmp_path, name=name, train={"max_steps": 400, "checkpoint_every": 1000, "threads": 1})
+        path = tmp_path / f"{name}.yaml"
+        path.write_text(cfg.to_yaml())
+        configs.append((cfg, path))
+    script = ("import sys\nfrom prism.pipeline import train_in_parallel\nfrom prism.run_config import RunConfig\n"
+              "train_in_parallel([RunConfig.load(p) for p in sys.argv[1:]], processes=2)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script, *(str(p) for _, p in configs)],
+                              env=_subprocess_env(PRISM_TEST_DATA_DELAY="0.02"), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    logs = [cfg.run_dir / "metrics.jsonl" for cfg, _ in configs]
+    deadline = time.time() + 120
+    while time.time() < deadline and not all(f.is_file() and f.stat().st_size for f in logs):
+        time.sleep(0.05)  # both runs have logged a step: training is under way in both children
+    workers = _children(parent.pid, "multiprocessing")
+    workers = [p for p in workers if "resource_tracker" not in (Path(f"/proc/{p}/cmdline").read_bytes().decode(
+        errors="replace"))]
+    assert parent.poll() is None and len(workers) == 2, f"expected two training children, found {workers}"
+    parent.kill()
+    parent.wait()
+    deadline = time.time() + 60
+    while time.time() < deadline and any(_running(p) for p in workers):
+        time.sleep(0.1)
+    alive = [p for p in workers if _running(p)]
+    for p in alive:
+        os.kill(p, signal.SIGKILL)  # do not leave them behind if the test fails
+    assert not alive, f"training children {alive} outlived their killed parent by 60 s"
+    for cfg, _ in configs:
+        last = cfg.run_dir / "checkpoints" / "last"
+        assert last.is_file(), "the orphaned run exited without saving the step it reached"
+        assert 0 < int(last.read_text().strip()[5:]) < 400 and not (cfg.run_dir / "policy").exists()
+
+
 def test_resume_refuses_another_observation_layout_before_training(tmp_path):
     cfg = tiny_config(tmp_path, train={"max_steps": 4})
     train(cfg)

@@ -80,37 +80,18 @@ def task_markdown(cells: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _data_dir(out: Path, data_from: Path | None, tasks: list[str], variant: str, *, object_coords: bool,
-              perturb: float) -> Path:
-    """``OUT/data``, or ``--data-from DIR`` once every task's file is found there (a mistyped
-    folder must not start a fresh collection somewhere else)."""
-    from .pipeline import dataset_path
-
-    if data_from is None:
-        return out / "data"
-    if not Path(data_from).is_dir():
-        raise FileNotFoundError(f"--data-from {data_from}: no such folder; give an earlier experiment's OUT/data "
-                                "folder, or drop --data-from to collect into OUT/data")
-    files = [dataset_path(t, variant, data_from, object_coords=object_coords, perturb=perturb) for t in tasks]
-    missing = [f.name for f in files if not f.exists()]
-    if missing:
-        found = sorted(p.name for p in Path(data_from).glob("*.hdf5")) or ["no .hdf5 files"]
-        raise FileNotFoundError(f"--data-from {data_from} lacks {', '.join(missing)} (found: {', '.join(found)}); "
-                                "the file name carries the variant and --perturb, so pass the same ones as the "
-                                "run that collected it, or drop --data-from to collect into OUT/data")
-    return Path(data_from)
-
-
 def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path, *, episodes: int, trials: int,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
              train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None,
              data_from: Path | None = None) -> dict:
-    from .pipeline import evaluate_policy, needs_object_coords, prepare_data, run_config_for, train_in_parallel
+    from .pipeline import (data_dir_for, evaluate_policy, needs_object_coords, prepare_data, run_config_for,
+                           train_in_parallel)
 
     # one dataset per task for every policy; with object coordinates if any policy reads them
     coords = needs_object_coords(policies)
-    data_dir = _data_dir(out, data_from, tasks, variant, object_coords=coords, perturb=perturb)
+    data_dir = data_dir_for(out, data_from, tasks, variant, object_coords=coords, perturb=perturb)
+    Path(out).mkdir(parents=True, exist_ok=True)  # only once the inputs are checked
     cells = []
     for task in tasks:
         dataset = prepare_data(task, variant, episodes, data_dir, workers=workers, encoder_id=encoder_id,
@@ -144,10 +125,12 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
                 num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
                 encoder_id: str = "patch4", train_processes: int = 2, perturb: float = 0.0,
                 temporal_ensemble: float | None = None, data_from: Path | None = None) -> dict:
-    from .pipeline import evaluate_policy, needs_object_coords, prepare_data, run_config_for, train_in_parallel
+    from .pipeline import (data_dir_for, evaluate_policy, needs_object_coords, prepare_data, run_config_for,
+                           train_in_parallel)
 
     coords = needs_object_coords([policy])
-    data_dir = _data_dir(out, data_from, [task], variant, object_coords=coords, perturb=perturb)
+    data_dir = data_dir_for(out, data_from, [task], variant, object_coords=coords, perturb=perturb)
+    Path(out).mkdir(parents=True, exist_ok=True)  # only once the inputs are checked
     dataset = prepare_data(task, variant, episodes, data_dir, workers=workers, encoder_id=encoder_id,
                            object_coords=coords, perturb=perturb)
     runs = [(n, seed, f"{task}-{variant}-{policy}-n{n}-seed{seed}") for n in memory for seed in seeds]
@@ -243,7 +226,6 @@ def run(args: argparse.Namespace) -> int:
                   workers=args.workers, num_envs=args.num_envs, recipe=args.recipe, overrides=args.overrides,
                   encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb,
                   temporal_ensemble=args.temporal_ensemble, data_from=args.data_from)
-    args.out.mkdir(parents=True, exist_ok=True)
     if args.experiment == "grid":
         run_grid(args.tasks, args.policies, args.seeds, args.out, **common)
     else:

@@ -9,6 +9,9 @@ evaluation whose result file exists (same checkpoint, task, trials and seeds) is
 from __future__ import annotations
 
 import json
+import os
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -32,6 +35,25 @@ def dataset_path(task: str, variant: str, out_dir: Path, *, object_coords: bool 
     its settings."""
     suffix = ("-coords" if object_coords else "") + (f"-perturb{perturb:g}" if perturb > 0 else "")
     return Path(out_dir) / f"{task}-{variant}{suffix}.hdf5"
+
+
+def data_dir_for(out: Path, data_from: Path | None, tasks: list[str], variant: str, *, object_coords: bool = False,
+                 perturb: float = 0.0) -> Path:
+    """``OUT/data``, or ``--data-from DIR`` (an earlier run's ``OUT/data``) once every task's file
+    is found there: a mistyped folder must not start a fresh collection somewhere else."""
+    if data_from is None:
+        return Path(out) / "data"
+    if not Path(data_from).is_dir():
+        raise FileNotFoundError(f"--data-from {data_from}: no such folder; give an earlier run's OUT/data "
+                                "folder, or drop --data-from to collect into OUT/data")
+    files = [dataset_path(t, variant, data_from, object_coords=object_coords, perturb=perturb) for t in tasks]
+    missing = [f.name for f in files if not f.exists()]
+    if missing:
+        found = sorted(p.name for p in Path(data_from).glob("*.hdf5")) or ["no .hdf5 files"]
+        raise FileNotFoundError(f"--data-from {data_from} lacks {', '.join(missing)} (found: {', '.join(found)}); "
+                                "the file name carries the variant and --perturb, so pass the same ones as the "
+                                "run that collected it, or drop --data-from to collect into OUT/data")
+    return Path(data_from)
 
 
 def prepare_data(task: str, variant: str, episodes: int, out_dir: Path, *, workers: int = 2, seed: int = 0,
@@ -64,11 +86,35 @@ def run_config_for(policy: str, dataset: Path, runs_dir: Path, run_name: str, *,
     return RunConfig.load(recipe_path, all_overrides)
 
 
-def _train_in_child(run_config) -> tuple[str, float]:
+_ORPHANED = threading.Event()
+
+
+def _stop_when_orphaned(parent_pid: int) -> None:
+    """A training child whose parent was killed (``kill``, not Ctrl-C, which reaches the whole
+    process group) must not train on unseen: stop it like a pre-emption, so it checkpoints the
+    step it reached and exits, and a rerun resumes from there."""
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        _ORPHANED.set()
+        os.kill(os.getpid(), signal.SIGTERM)  # the trainer saves at the end of its current step
+        time.sleep(120.0)
+        os._exit(143)  # the trainer never got to stop
+
+    threading.Thread(target=watch, name="stop-when-orphaned", daemon=True).start()
+
+
+def _train_in_child(run_config, parent_pid: int | None = None) -> tuple[str, float]:
     from .train import train
 
+    if parent_pid is not None:
+        _stop_when_orphaned(parent_pid)
     t0 = time.perf_counter()
-    return str(train(run_config)), time.perf_counter() - t0
+    try:
+        return str(train(run_config)), time.perf_counter() - t0
+    finally:
+        if _ORPHANED.is_set():
+            os._exit(143)  # nobody reads the result, and the pool's pipes would keep this process waiting
 
 
 def train_in_parallel(run_configs: list, processes: int = 2) -> list[tuple[Path, float]]:
@@ -88,7 +134,7 @@ def train_in_parallel(run_configs: list, processes: int = 2) -> list[tuple[Path,
     bars = [tqdm(total=rc.train.max_steps, desc=f"train {rc.name}", position=i, leave=True, unit="step")
             for i, rc in enumerate(children)]
     with ProcessPoolExecutor(max_workers=processes, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(_train_in_child, rc) for rc in children]
+        futures = [pool.submit(_train_in_child, rc, os.getpid()) for rc in children]
         while not all(f.done() for f in futures):
             time.sleep(2.0)
             for bar, rc in zip(bars, children):

@@ -34,6 +34,7 @@ class QuickstartConfig:
     collect_seed: int = 0
     encoder_id: str = "patch4"
     recipe: str = "quickstart.yaml"
+    train_steps: int | None = None  # optimizer steps per policy (None: the recipe's train.max_steps, 2000)
     train_overrides: list[str] = field(default_factory=list)
     train_processes: int = 2  # the two policies train side by side (one torch thread each)
     eval_trials: int = 20
@@ -41,19 +42,23 @@ class QuickstartConfig:
     num_envs: int = 2
     videos: int = 1
     out: Path = Path("outputs/quickstart")
+    data_from: Path | None = None  # an earlier quickstart's OUT/data: reuse its demos and cache
     smoke: bool = False
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
+        self.data_from = Path(self.data_from) if self.data_from is not None else None
         self.eval_seeds = tuple(self.eval_seeds)
+        if self.train_steps is not None and self.train_steps < 1:
+            raise ValueError(f"train_steps must be >= 1, got {self.train_steps}")
         for name in ("episodes", "workers", "eval_trials", "num_envs", "train_processes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
     @classmethod
     def smoke_test(cls, **kw) -> "QuickstartConfig":
-        base = dict(episodes=3, eval_trials=2, videos=1, smoke=True,
-                    train_overrides=["train.max_steps=20", "train.batch_size=4", "train.warmup_steps=2",
+        base = dict(episodes=3, eval_trials=2, videos=1, smoke=True, train_steps=20,
+                    train_overrides=["train.batch_size=4", "train.warmup_steps=2",
                                      "train.checkpoint_every=10", "train.log_every=5",
                                      "model.d_model=32", "model.head_hidden=64"])
         base.update(kw)
@@ -68,22 +73,25 @@ def run_quickstart(cfg: QuickstartConfig) -> dict:
     import remembench
 
     from .evaluation.report import markdown_table, plot_gate_trace
-    from .pipeline import evaluate_policy, prepare_data, run_config_for, train_in_parallel
+    from .pipeline import data_dir_for, evaluate_policy, prepare_data, run_config_for, train_in_parallel
 
     if cfg.task not in remembench.available_tasks():
         raise ValueError(f"unknown task {cfg.task!r}; available: {', '.join(remembench.available_tasks())}")
+    data_dir = data_dir_for(cfg.out, cfg.data_from, [cfg.task], cfg.variant)
     cfg.out.mkdir(parents=True, exist_ok=True)
     _stage(f"collect {cfg.episodes} expert demonstrations of {cfg.task}-{cfg.variant}, encode their frames "
            f"with {cfg.encoder_id!r}")
     t0 = time.perf_counter()
-    dataset = prepare_data(cfg.task, cfg.variant, cfg.episodes, cfg.out / "data", workers=cfg.workers,
+    dataset = prepare_data(cfg.task, cfg.variant, cfg.episodes, data_dir, workers=cfg.workers,
                            seed=cfg.collect_seed, encoder_id=cfg.encoder_id)
     timings = {"data_s": time.perf_counter() - t0}
     rows, evals, traces = [], {}, {}
     _stage(f"train {' and '.join(POLICIES)} with the same recipe, data and seed"
            + (f", {cfg.train_processes} at a time in parallel processes" if cfg.train_processes > 1 else ""))
+    steps = [f"train.max_steps={cfg.train_steps}"] if cfg.train_steps is not None else []
+    overrides = [*steps, *cfg.train_overrides]  # the user's overrides come last and win
     run_configs = [run_config_for(name, dataset, cfg.out / "runs", name, recipe=cfg.recipe,
-                                  overrides=cfg.train_overrides, encoder_id=cfg.encoder_id) for name in POLICIES]
+                                  overrides=overrides, encoder_id=cfg.encoder_id) for name in POLICIES]
     t1 = time.perf_counter()
     trained = train_in_parallel(run_configs, processes=cfg.train_processes)
     timings["train_s"] = time.perf_counter() - t1  # wall time of the stage (the runs overlap)
@@ -104,7 +112,8 @@ def run_quickstart(cfg: QuickstartConfig) -> dict:
     out = {"task": cfg.task, "variant": cfg.variant, "policies": evals,
            "memory_gain": evals["prism"]["success"] - evals["prism-nomem"]["success"],
            "episodes": cfg.episodes, "eval_seeds": list(cfg.eval_seeds), "encoder_id": cfg.encoder_id,
-           "smoke": cfg.smoke, "timings_s": timings, "train_seconds_per_policy": train_seconds,
+           "smoke": cfg.smoke, "data_dir": str(data_dir), "timings_s": timings,
+           "train_seconds_per_policy": train_seconds,
            "total_s": time.perf_counter() - t0,
            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}}
     print("\n" + table)
@@ -136,21 +145,32 @@ def plot_success(evals: dict, path: Path, title: str) -> None:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default=DEFAULT_TASK, help=f"lite ReMemBench task (default {DEFAULT_TASK})")
     p.add_argument("--episodes", type=int, help="demonstrations to collect (default 160; --smoke: 3)")
-    p.add_argument("--trials", type=int, help="closed-loop trials per policy (default 20; --smoke: 2)")
+    p.add_argument("--steps", type=int,
+                   help="training steps per policy (default: the recipe's 2000; --smoke: 20)")
+    p.add_argument("--trials", type=int,
+                   help="closed-loop trials per policy and evaluation seed (default 20; --smoke: 2)")
+    p.add_argument("--eval-seeds", type=int, nargs="+", default=[0],
+                   help="evaluation seeds (default 0; disjoint from the collection seeds)")
     p.add_argument("--workers", type=int, default=2, help="collection processes")
     p.add_argument("--train-processes", type=int, default=2,
                    help="policies trained at once, one process and one torch thread each (default 2; 1: in turn)")
     p.add_argument("--encoder", help="frozen encoder id for the feature cache (default patch4)")
     p.add_argument("--out", type=Path, default=Path("outputs/quickstart"), help="output folder")
+    p.add_argument("--data-from", type=Path,
+                   help="an earlier quickstart's OUT/data folder: train on its demonstrations and feature cache "
+                        "instead of collecting again (e.g. to compare training seeds: seed=1)")
     p.add_argument("--json", type=Path, help="result file (default: <out>/result.json)")
     p.add_argument("--smoke", action="store_true", help="toy sizes: the whole path in a few minutes")
     p.add_argument("overrides", nargs="*", help="training overrides for both policies, e.g. train.max_steps=300")
 
 
 def run(args: argparse.Namespace) -> int:
-    kw = dict(task=args.task, workers=args.workers, out=args.out, train_processes=args.train_processes)
+    kw = dict(task=args.task, workers=args.workers, out=args.out, train_processes=args.train_processes,
+              eval_seeds=tuple(args.eval_seeds), data_from=args.data_from)
     if args.episodes:
         kw["episodes"] = args.episodes
+    if args.steps:
+        kw["train_steps"] = args.steps
     if args.trials:
         kw["eval_trials"] = args.trials
     if args.encoder:
