@@ -134,3 +134,12 @@ def test_task_table_pools_seeds_and_counts_reached_decisions():
     assert "| task | prism | prism-nomem |" in md
     assert "| CookMeat | 0.70 (14/20, reached decision 19/20) | 0.30 (3/10, reached decision 10/10) |" in md
     assert "| RetrieveOil | 0.25 (1/4) | – |" in md
+
+
+def test_quickstart_refuses_bad_sizes_before_any_work(tmp_path):
+    from prism.cli import main
+
+    for flag in ("--steps", "--episodes", "--trials"):
+        with pytest.raises(ValueError, match="must be >= 1, got 0"):
+            main(["quickstart", flag, "0", "--out", str(tmp_path / "qs")])
+    assert not (tmp_path / "qs").exists()

@@ -167,11 +167,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     kw = dict(task=args.task, workers=args.workers, out=args.out, train_processes=args.train_processes,
               eval_seeds=tuple(args.eval_seeds), data_from=args.data_from)
-    if args.episodes:
+    if args.episodes is not None:
         kw["episodes"] = args.episodes
-    if args.steps:
+    if args.steps is not None:
         kw["train_steps"] = args.steps
-    if args.trials:
+    if args.trials is not None:
         kw["eval_trials"] = args.trials
     if args.encoder:
         kw["encoder_id"] = args.encoder
