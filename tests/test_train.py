@@ -480,9 +480,7 @@ def test_parallel_training_children_stop_when_their_parent_is_killed(tmp_path):
     deadline = time.time() + 120
     while time.time() < deadline and not all(f.is_file() and f.stat().st_size for f in logs):
         time.sleep(0.05)  # both runs have logged a step: training is under way in both children
-    workers = _children(parent.pid, "multiprocessing")
-    workers = [p for p in workers if "resource_tracker" not in (Path(f"/proc/{p}/cmdline").read_bytes().decode(
-        errors="replace"))]
+    workers = _children(parent.pid, "spawn_main")  # the pool's workers, not its resource tracker
     assert parent.poll() is None and len(workers) == 2, f"expected two training children, found {workers}"
     parent.kill()
     parent.wait()
