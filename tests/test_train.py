@@ -586,7 +586,10 @@ def test_torchrun_two_processes_train_like_one(tmp_path):
     cfg_file.write_text(cfg.to_yaml())
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone",
            "-m", "prism.train", str(cfg_file), "name=ddp"]
-    out = subprocess.run(cmd, env=_subprocess_env(), capture_output=True, text=True, timeout=300)
+    # faulthandler: a rank that aborts prints where (one rank of this test has aborted at exit, rarely,
+    # "terminate called without an active exception"; not reproduced outside pytest in 45 runs)
+    env = _subprocess_env(PYTHONFAULTHANDLER="1")
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
     ddp_dir = cfg.run_dir.parent / "ddp"
     assert json.loads((ddp_dir / "run_info.json").read_text())["world_size"] == 2
@@ -597,7 +600,7 @@ def test_torchrun_two_processes_train_like_one(tmp_path):
     # a DDP run resumed from its middle checkpoint ends bit-exactly where it ended before
     (ddp_dir / "checkpoints" / "last").write_text("step_3\n")
     shutil.rmtree(ddp_dir / "policy")
-    out = subprocess.run(cmd, env=_subprocess_env(), capture_output=True, text=True, timeout=300)
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "3 steps (6/6)" in out.stdout, out.stdout + out.stderr
     resumed = _weights(ddp_dir / "policy")
     assert all(torch.equal(resumed[k], ddp[k]) for k in ddp)
