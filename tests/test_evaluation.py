@@ -191,3 +191,10 @@ def test_scripted_expert_through_the_evaluator_reaches_expert_success(monkeypatc
     assert res.agent == "expert"
     assert [t.error for t in res.trials] == [None] * 3
     assert res.success_rate == 1.0
+    # the task's milestones come through per trial and counted: every trial turned the burner off on time
+    d = res.to_dict()
+    assert d["milestones"] == {"burner_on": 3, "wrong_burner_on": 0, "burner_off": 3, "off_early": 0,
+                               "off_on_time": 3, "off_late": 0}
+    assert all(t.milestones["off_on_time"] for t in res.trials)
+    md = markdown_table([{"policy": "expert", **d}])
+    assert "| expert | CookMeat | burner_on 3/3, wrong_burner_on 0/3, burner_off 3/3, off_early 0/3," in md

@@ -136,6 +136,24 @@ def test_task_table_pools_seeds_and_counts_reached_decisions():
     assert "| RetrieveOil | 0.25 (1/4) | – |" in md
 
 
+def test_milestone_table_pools_training_seeds():
+    from prism.evaluation.report import milestone_table
+    from prism.experiment import pooled_milestones
+
+    cells = [
+        {"policy": "prism", "task": "CookMeat", "trials": 10, "milestones": {"burner_on": 10, "off_early": 2}},
+        {"policy": "prism", "task": "CookMeat", "trials": 10, "milestones": {"burner_on": 9, "off_early": 5}},
+        {"policy": "prism-nomem", "task": "CookMeat", "trials": 10, "milestones": {"burner_on": 7, "off_early": 0}},
+        {"policy": "prism", "task": "RetrieveOil", "trials": 4},  # a cell from before milestones existed
+    ]
+    rows = pooled_milestones(cells)
+    assert rows[0] == {"policy": "prism", "task": "CookMeat", "trials": 20, "milestones": {"burner_on": 19, "off_early": 7}}
+    md = milestone_table(rows)
+    assert "| prism | CookMeat | burner_on 19/20, off_early 7/20 |" in md
+    assert "| prism-nomem | CookMeat | burner_on 7/10, off_early 0/10 |" in md
+    assert "RetrieveOil" not in md
+
+
 def test_quickstart_refuses_bad_sizes_before_any_work(tmp_path):
     from prism.cli import main
 

@@ -13,19 +13,39 @@ from remembench.rollout import run_expert_episode
 from remembench.tasks.base import CONTROL_FREQ
 
 
+# milestones that mark a wrong choice or a spoilt episode; every other milestone is a stage a success passes
+FAILURE_MILESTONES = {"reopened_wrong", "put_on_wrong_saucer", "put_down_elsewhere", "put_down_wrong_spot",
+                      "wrong_burner_on", "off_early", "off_late", "add_early", "add_late", "off_before_adding",
+                      "door_shut_too_early", "overreached", "plate_moved"}
+
+
 @pytest.mark.parametrize("task", LITE_TASKS)
 def test_expert_solves_lite_task_on_a_few_seeds(task):
     env = cached_env(task)
     for seed in (0, 1, 2):
         t0 = time.perf_counter()
         flags = []  # (memory_needed, success) per step: the evaluator's "reached decision" reads the first
-        res = run_expert_episode(env, seed=seed, on_step=lambda e, o, i: flags.append((i["memory_needed"], i["success"])))
+        infos = []
+        res = run_expert_episode(env, seed=seed, on_step=lambda e, o, i: (flags.append((i["memory_needed"], i["success"])),
+                                                                          infos.append(i)))
         assert res.success, f"{task} seed {seed}: expert failed after {res.steps} steps"
         assert res.steps < env.unwrapped.horizon
         first_needed = next((k for k, (m, _) in enumerate(flags) if m), None)
         first_success = next(k for k, (_, s) in enumerate(flags) if s)
         assert first_needed is not None and first_needed < first_success, f"{task}: memory_needed never came first"
+        # a success passes every stage milestone and no failure one; the milestones latch, starting all false
+        reached = infos[-1]["milestones"]
+        assert reached
+        assert {k for k, v in reached.items() if v} == set(reached) - FAILURE_MILESTONES, (task, seed, reached)
+        for before, after in zip(infos, infos[1:]):
+            assert all(after["milestones"][k] for k, v in before["milestones"].items() if v)
     assert time.perf_counter() - t0 < 30  # lite expert episodes are short (target < 10 s on a quiet core)
+
+
+def test_milestones_are_false_at_reset():
+    for task in LITE_TASKS:
+        _, info = cached_env(task).reset(seed=5)
+        assert info["milestones"] and not any(info["milestones"].values()), (task, info["milestones"])
 
 
 @pytest.mark.parametrize("task", ["CookMeat", "WashAndReturnToContainer"])
@@ -56,9 +76,11 @@ def test_memoryless_expert_fails_when_its_guess_is_wrong():
             if term or trunc:
                 break
         assert expert.guessed
-        outcomes.append((expert.memory == info["params"]["saucer"], info["success"]))
-    for right_guess, success in outcomes:
+        outcomes.append((expert.memory == info["params"]["saucer"], info["success"], info["milestones"]))
+    for right_guess, success, reached in outcomes:
         assert right_guess == success
+        assert reached["put_on_right_saucer"] == right_guess and reached["put_on_wrong_saucer"] == (not right_guess)
+    assert {g for g, _, _ in outcomes} == {True, False}  # the seeds cover both a right and a wrong guess
 
 
 def test_make_expert_rejects_foreign_envs():

@@ -16,15 +16,15 @@ import argparse
 import math
 from pathlib import Path
 
-from .evaluation.report import write_json
+from .evaluation.report import milestone_table, write_json
 
 
 def _cell_row(policy: str, task: str, policy_dir, result: dict, seed: int, seconds_train: float,
               seconds_eval: float, extra: dict | None = None) -> dict:
     return {"policy": policy, "task": task, "seed": seed, "success": result["success"],
             "successes": result["successes"], "trials": result["trials"],
-            "reached_decision": result.get("reached_decision"), "checkpoint": str(policy_dir),
-            "seconds_train": seconds_train, "seconds_eval": seconds_eval, **(extra or {})}
+            "reached_decision": result.get("reached_decision"), "milestones": result.get("milestones", {}),
+            "checkpoint": str(policy_dir), "seconds_train": seconds_train, "seconds_eval": seconds_eval, **(extra or {})}
 
 
 def _eval_folder(temporal_ensemble: float | None) -> str:
@@ -80,6 +80,18 @@ def task_markdown(cells: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def pooled_milestones(cells: list[dict]) -> list[dict]:
+    """One row per (policy, task): milestone counts and trials summed over training seeds."""
+    pooled: dict[tuple[str, str], dict] = {}
+    for c in cells:
+        row = pooled.setdefault((c["policy"], c["task"]), {"policy": c["policy"], "task": c["task"], "trials": 0,
+                                                            "milestones": {}})
+        row["trials"] += c["trials"]
+        for name, k in (c.get("milestones") or {}).items():
+            row["milestones"][name] = row["milestones"].get(name, 0) + k
+    return list(pooled.values())
+
+
 def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path, *, episodes: int, trials: int,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
@@ -109,7 +121,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
             print(f"{name}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
             write_json(out / "results.json", {"cells": cells})
     table = category_rows(cells)
-    md = category_markdown(table) + "\n" + task_markdown(cells)
+    md = category_markdown(table) + "\n" + task_markdown(cells) + "\n" + milestone_table(pooled_milestones(cells))
     (out / "table.md").write_text(md)
     data = {"cells": cells, "categories": table, "markdown": md, "tasks": tasks, "policies": policies,
             "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,

@@ -103,7 +103,8 @@ def run_quickstart(cfg: QuickstartConfig) -> dict:
                                           videos=cfg.videos)
         timings[f"eval_{name}_s"] = seconds
         evals[name] = {"success": result["success"], "trials": result["trials"], "successes": result["successes"],
-                       "reached_decision": result.get("reached_decision"), "checkpoint": str(policy_dir)}
+                       "reached_decision": result.get("reached_decision"), "milestones": result.get("milestones", {}),
+                       "checkpoint": str(policy_dir)}
         rows.append({"policy": name, **result})
         traces[name] = result.get("gate_trace", [])
     table = markdown_table(rows)

@@ -172,7 +172,7 @@ class RememEnv(gym.Env):
             "memory_variable": e.MEMORY_VARIABLE, "memory_value": copy.deepcopy(e.memory_now()),
             "memory_class": e.memory_class_now(),
             "cue_window": bool(e.cue_window()), "decision_step": bool(e.decision_step()),
-            "memory_needed": bool(e.memory_needed()),
+            "memory_needed": bool(e.memory_needed()), "milestones": dict(e.reached),
             "privileged": e.privileged(), "params": copy.deepcopy(e.spec.params), "step": self._steps,
         }
 

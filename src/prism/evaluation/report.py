@@ -37,10 +37,23 @@ def markdown_table(rows: list[dict], categories: dict[str, dict] | None = None) 
         s = "n/a" if math.isnan(r["success"]) else f"{r['success']:.2f} ({r['successes']}/{r['trials']})"
         d = f"{r['reached_decision']}/{r['trials']}" if "reached_decision" in r else "n/a"
         lines.append(f"| {r.get('policy', '')} | {r['task']} | {s} | {d} | {r['trials']} |")
+    if any(r.get("milestones") for r in rows):
+        lines += ["", milestone_table(rows).rstrip("\n")]
     if categories:
         lines += ["", "| category | success | trials |", "|---|---|---|"]
         for cat, c in sorted(categories.items()):
             lines.append(f"| {cat} | {c['success']:.2f} ({c['successes']}/{c['trials']}) | {c['trials']} |")
+    return "\n".join(lines) + "\n"
+
+
+def milestone_table(rows: list[dict]) -> str:
+    """Where trials stopped: each row's task milestones (in task order) with how many trials reached
+    each ("..._wrong", "..._early", "..._late" flags are memory-dependent choices made wrongly)."""
+    lines = ["| policy | task | trials reaching each milestone |", "|---|---|---|"]
+    for r in rows:
+        if r.get("milestones"):
+            reached = ", ".join(f"{name} {k}/{r['trials']}" for name, k in r["milestones"].items())
+            lines.append(f"| {r.get('policy', '')} | {r['task']} | {reached} |")
     return "\n".join(lines) + "\n"
 
 

@@ -60,6 +60,9 @@ class TrialResult:
     # the episode reached a decision step (the task's info flag): a failure that never got there is
     # a manipulation failure, one that did is a wrong (or unfinished) memory-dependent choice
     reached_decision: bool = False
+    # the task's progress milestones this trial reached (info["milestones"], latched by the env):
+    # where a failure stopped, and whether its memory-dependent choice was right
+    milestones: dict[str, bool] = field(default_factory=dict)
 
 
 @dataclass
@@ -86,8 +89,18 @@ class RolloutResult:
                 "successes": sum(t.success for t in done), "trials": len(done),
                 "failed_trials": len(self.trials) - len(done),
                 "reached_decision": sum(t.reached_decision for t in done),
+                "milestones": milestone_counts(done),
                 "seeds": [t.seed for t in self.trials], "per_trial": [asdict(t) for t in self.trials],
                 "gate_trace": self.gate_trace}
+
+
+def milestone_counts(trials: list[TrialResult]) -> dict[str, int]:
+    """How many of ``trials`` reached each milestone (in the task's order)."""
+    counts: dict[str, int] = {}
+    for t in trials:
+        for name, hit in t.milestones.items():
+            counts[name] = counts.get(name, 0) + int(bool(hit))
+    return counts
 
 
 def _plain(v):
@@ -239,6 +252,7 @@ def _run_wave(agent, pool: _Pool, wave: list[tuple[int, int]], cfg: RolloutConfi
                     active[i] = False
     trials = [(TrialResult(seed, success[i] and errors[i] is None, steps[i], error=errors[i],
                            memory_value=_plain((infos[i] or {}).get("memory_value")),
-                           reached_decision=decided[i]), frames[i])
+                           reached_decision=decided[i],
+                           milestones=dict((infos[i] or {}).get("milestones") or {})), frames[i])
               for i, (seed, _) in enumerate(wave)]
     return {"trials": trials, "gate_trace": gate_trace if isinstance(agent, PolicyAgent) else []}

@@ -40,6 +40,7 @@ class WashTaskEnv(KitchenTaskEnv):
         self.sink.lever.set_angle(self.sim, 0.7)  # water already running in these tasks
         self.washed_steps = 0
         self.still_steps = 0
+        self.put_down = None  # where the washed fruit was first set down (task-specific): the memory-dependent choice
 
     def task_step(self):
         p = self.object_pos(self.fruit)
@@ -48,6 +49,16 @@ class WashTaskEnv(KitchenTaskEnv):
         v = self.sim.data.get_joint_qvel(self.objects[self.fruit].joints[0])[:3]
         held_still = self.washed and self.gripper_holding(self.fruit) and p[2] > TOP_Z + 0.08 and np.linalg.norm(v) < 0.02
         self.still_steps = self.still_steps + 1 if held_still else 0
+        if self.put_down is None and self.washed and self.fruit_resting() and not self.sink.contains(p):
+            self.put_down = self.put_down_place()
+
+    def put_down_place(self):
+        """Where the washed fruit came to rest outside the sink (the task's choice; see milestones)."""
+        raise NotImplementedError
+
+    def milestones(self):
+        return {"fruit_picked": self.gripper_holding(self.fruit), "washed": self.washed,
+                "out_of_sink": self.washed and self.out_of_sink()}
 
     def lifted_out(self) -> bool:
         """Washed fruit held still above the counter for 1 s: the arm has come to rest (its posture
@@ -120,6 +131,16 @@ class WashAndReturnToContainer(WashTaskEnv):
     def is_success(self):
         return self.washed and self.on_saucer() == self.spec.params["saucer"] and self.fruit_resting()
 
+    def put_down_place(self):
+        i = self.on_saucer()
+        return -1 if i is None else i  # -1: on the counter or floor, on neither saucer
+
+    def milestones(self):
+        right = self.spec.params["saucer"]
+        return {**super().milestones(), "put_on_right_saucer": self.put_down == right,
+                "put_on_wrong_saucer": self.put_down is not None and self.put_down not in (right, -1),
+                "put_down_elsewhere": self.put_down == -1}
+
     def cue_window(self):
         return not self.washed and self.on_saucer() is not None
 
@@ -163,10 +184,19 @@ class WashAndReturnToOriginalSpot(WashTaskEnv):
         p = self.object_pos(self.fruit)
         return abs(p[2] - TOP_Z - self.object_kinds[self.fruit].half_height) < 0.02
 
-    def is_success(self):
+    def near_start(self) -> bool:
         p = self.object_pos(self.fruit)
-        near = np.hypot(*(p[:2] - np.array(self.spec.params["start_xy"]))) < self.RADIUS
-        return self.washed and near and self.on_counter() and self.fruit_resting()
+        return bool(np.hypot(*(p[:2] - np.array(self.spec.params["start_xy"]))) < self.RADIUS)
+
+    def is_success(self):
+        return self.washed and self.near_start() and self.on_counter() and self.fruit_resting()
+
+    def put_down_place(self):
+        return "right" if self.near_start() and self.on_counter() else "wrong"
+
+    def milestones(self):
+        return {**super().milestones(), "put_down_right_spot": self.put_down == "right",
+                "put_down_wrong_spot": self.put_down == "wrong"}
 
     def cue_window(self):
         return not self.washed and self.on_counter()

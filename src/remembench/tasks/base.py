@@ -158,6 +158,8 @@ class KitchenTaskEnv(ManipulationEnv):
         self.spec.params["base_start"] = self.place_base(self.episode_rng)
         self.sim.forward()
         self.update_fixture_visuals()
+        self.reached = dict.fromkeys(self.milestones(), False)
+        self._update_milestones()
 
     def place_base(self, rng: np.random.Generator) -> list[float]:
         """Set the base's start offset from the work pose (x forward, y left; zero in lite variants).
@@ -182,6 +184,7 @@ class KitchenTaskEnv(ManipulationEnv):
             if hasattr(fx, "update"):  # mechanisms (a microwave's latch) act once per control step
                 fx.update(self.sim)
         self.task_step()
+        self._update_milestones()
         self.update_fixture_visuals()
         return super()._post_action(action)
 
@@ -213,6 +216,19 @@ class KitchenTaskEnv(ManipulationEnv):
         episode is at the memory-dependent choice. decision_step() can wait for the expert's own
         pauses (arm at rest), which a learned policy need not make; tasks override this when so."""
         return self.decision_step()
+
+    # ----- progress milestones (analysis only, never part of success) -----
+    def milestones(self) -> dict[str, bool]:
+        """Named stages of an episode in task order, each a predicate on this step's state. The env
+        latches them (``self.reached``, info["milestones"]: which the episode has reached so far), so
+        an evaluation can say where a failed trial stopped and whether its memory-dependent choice
+        was right ("..._right" / "..._wrong" flags) or its manipulation failed. Every flag is false
+        at reset. Latched per step: ``set_state`` does not restore them."""
+        return {}
+
+    def _update_milestones(self) -> None:
+        for name, now in self.milestones().items():
+            self.reached[name] = self.reached.get(name, False) or bool(now)
 
     @property
     def num_choices(self) -> int:

@@ -126,6 +126,14 @@ class ObjectSetTaskEnv(KitchenTaskEnv):
     def extra_success(self) -> bool:
         return True
 
+    def milestones(self):
+        moved, n = self.moved(), len(self.items())
+        shut = moved >= 1 and self.door_shut()
+        return {"first_item_in": moved >= 1, "all_items_in": moved == n,
+                "door_shut_with_all_in": shut and moved == n,
+                "door_shut_too_early": shut and moved < n,  # as if none were left
+                "overreached": self.overreached}  # reached for one more when none were left
+
     def is_success(self):
         return (not self.overreached and all(self.in_container(n) for n in self.items()) and self.door_shut()
                 and self.extra_success())
@@ -311,6 +319,9 @@ class RelocateBowls(ObjectSetTaskEnv):
     def extra_success(self):
         # "only the bowls": no plate has left the counter corner
         return all(self.at_source(n) for n in self.plates())
+
+    def milestones(self):
+        return {**super().milestones(), "plate_moved": not self.extra_success()}
 
     def sample_episode(self, rng):
         count, ci = self.sample_count(rng)

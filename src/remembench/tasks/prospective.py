@@ -70,6 +70,17 @@ class CookingTaskEnv(KitchenTaskEnv):
                 self.periods[i].append((self.on_since[i], self.t))
                 self.on_since[i] = None
 
+    def _timing(self, elapsed_steps: int, target_s: float) -> str:
+        """"early", "on_time" or "late": an interval against its target +- the tolerance."""
+        err = elapsed_steps - target_s * CONTROL_FREQ
+        return "on_time" if abs(err) <= self.tol_steps else ("early" if err < 0 else "late")
+
+    def _burner_milestones(self) -> dict[str, bool]:
+        b = self.spec.params["burner"]
+        return {"burner_on": self.on_since[b] is not None or bool(self.periods[b]),
+                "wrong_burner_on": any(self.on_since[j] is not None or self.periods[j]
+                                       for j in range(len(self.stove.knobs)) if j != b)}
+
     def elapsed_steps(self, burner: int) -> int | None:
         s = self.on_since[burner]
         return None if s is None else self.t - s
@@ -117,6 +128,13 @@ class CookMeat(CookingTaskEnv):
         b = self.spec.params["burner"]
         other_never_on = all(not self.periods[j] and self.on_since[j] is None for j in range(2) if j != b)
         return self._cooked_right(b, self.spec.params["duration_s"]) and self.on_since[b] is None and other_never_on
+
+    def milestones(self):
+        b = self.spec.params["burner"]
+        off = self._timing(self.periods[b][0][1] - self.periods[b][0][0], self.spec.params["duration_s"]) \
+            if self.periods[b] else None
+        return {**self._burner_milestones(), "burner_off": off is not None,
+                **{f"off_{k}": off == k for k in ("early", "on_time", "late")}}
 
     def memory_now(self):
         e = self.elapsed_steps(self.spec.params["burner"])
@@ -213,6 +231,23 @@ class CookMeatAndVegetable(CookingTaskEnv):
         ok_off = abs((end - self.added_at) - self.spec.params["off_delay_s"] * CONTROL_FREQ) <= self.tol_steps
         other_never_on = all(not self.periods[j] and self.on_since[j] is None for j in range(2) if j != b)
         return ok_add and ok_off and other_never_on
+
+    def milestones(self):
+        b = self.spec.params["burner"]
+        starts = [p[0] for p in self.periods[b]] + ([self.on_since[b]] if self.on_since[b] is not None else [])
+        add = off = None
+        if self.added_at is not None and starts:
+            add = self._timing(self.added_at - starts[0], self.spec.params["add_delay_s"])
+        ends = [e for _, e in self.periods[b] if self.added_at is not None and e > self.added_at]
+        if ends:
+            off = self._timing(ends[0] - self.added_at, self.spec.params["off_delay_s"])
+        return {**self._burner_milestones(), "veg_grasped": self.gripper_holding(self.veg),
+                "veg_added": self.added_at is not None,
+                **{f"add_{k}": add == k for k in ("early", "on_time", "late")},
+                "off_before_adding": bool(self.periods[b]) and (self.added_at is None
+                                                                or self.periods[b][0][1] <= self.added_at),
+                "burner_off_after_adding": off is not None,
+                **{f"off_{k}": off == k for k in ("early", "on_time", "late")}}
 
     def memory_now(self):
         b = self.spec.params["burner"]

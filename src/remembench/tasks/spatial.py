@@ -39,6 +39,7 @@ class DrawerTaskEnv(KitchenTaskEnv):
 
     def open_all(self):
         self.closed_at, self.reopened_early = None, False
+        self.reopened = None  # the first drawer opened after all were closed: the memory-dependent choice
         for i in range(self.drawers.num_drawers):
             self.drawers.set_opening(self.sim, i, self.OPEN)
         self.sink.lever.set_angle(self.sim, 0.0)
@@ -60,14 +61,26 @@ class DrawerTaskEnv(KitchenTaskEnv):
         if self.closed_at is None:
             if self.all_closed():
                 self.closed_at = self.t
-        elif self.t - self.closed_at < self.hold_steps and not self.all_closed():
+            return
+        if self.t - self.closed_at < self.hold_steps and not self.all_closed():
             self.reopened_early = True
+        if self.reopened is None:
+            self.reopened = next((i for i in range(self.drawers.num_drawers) if self.drawers.is_open(self.sim, i)), None)
 
     def hold_respected(self) -> bool:
         return self.closed_at is not None and not self.reopened_early
 
     def task_step(self):
         self.track_hold()
+
+    def milestones(self):
+        closed = self.closed_at is not None
+        held = closed and self.gripper_holding(self.item)
+        return {"drawers_closed": closed,
+                "reopened_right": self.reopened == self.spec.params["drawer"],
+                "reopened_wrong": self.reopened is not None and self.reopened != self.spec.params["drawer"],
+                "item_grasped": held,
+                "item_out_of_drawer": held and self.item_drawer(self.item) is None}
 
     def settled_closed(self) -> bool:
         return self.closed_at is not None and self.t - self.closed_at >= SETTLE_STEPS and self.all_closed()
