@@ -95,7 +95,7 @@ class CookingTaskEnv(KitchenTaskEnv):
         if not periods:
             return False
         s, e = periods[0]
-        return abs((e - s) - target_s * CONTROL_FREQ) <= self.tol_steps
+        return self._timing(e - s, target_s) == "on_time"
 
 
 class CookMeat(CookingTaskEnv):
@@ -227,8 +227,8 @@ class CookMeatAndVegetable(CookingTaskEnv):
         if self.added_at is None or self.on_since[b] is not None or not self.periods[b]:
             return False
         start, end = self.periods[b][0]
-        ok_add = abs((self.added_at - start) - self.spec.params["add_delay_s"] * CONTROL_FREQ) <= self.tol_steps
-        ok_off = abs((end - self.added_at) - self.spec.params["off_delay_s"] * CONTROL_FREQ) <= self.tol_steps
+        ok_add = self._timing(self.added_at - start, self.spec.params["add_delay_s"]) == "on_time"
+        ok_off = self._timing(end - self.added_at, self.spec.params["off_delay_s"]) == "on_time"
         other_never_on = all(not self.periods[j] and self.on_since[j] is None for j in range(2) if j != b)
         return ok_add and ok_off and other_never_on
 
