@@ -263,8 +263,9 @@ def test_adapter_matches_the_sampler_exactly(demos, tmp_path):
     adapter = ds.observation_adapter()
     item = _window(ds, "demo_0", 6)
     single = adapter(_env_obs(demos, "demo_0", 6))
-    assert single["observation.state"].shape == (1, 5) and single["task"] == ["task 0"]
+    assert single["observation.state"].shape == (1, 5)
     assert torch.equal(single["observation.state"][0], item["observation.state"][-1])
+    assert torch.equal(single["task"][0], item["task"]), "live instructions get the training embedding"
     for cam in CAMERAS:
         # the adapter rounds through float16 like the cache; a CNN's float32 output can differ in the
         # last bit between batch sizes, which may flip one float16 rounding (<= 1 ulp, ~1e-3 here)
@@ -290,12 +291,25 @@ def test_adapter_is_bit_identical_for_a_parameter_free_encoder(demos):
         assert torch.equal(out[f"observation.features.{cam}"][0], item[f"observation.features.{cam}"][-1])
 
 
-def test_adapter_refuses_a_different_text_encoder(demos, tmp_path):
-    adapter = _ds(demos, encoder_id="patch16").observation_adapter()
+def test_adapter_embeds_instructions_with_the_training_encoder(demos, monkeypatch):
+    ds = _ds(demos, encoder_id="patch16", text_encoder="hash")
+    adapter = ds.observation_adapter()
     assert adapter.text_encoder == "hash-32" and adapter.text_dim == 32
-    settings = adapter.to_dict()
-    settings["text_encoder"] = "minilm-l6-v2"
-    with pytest.raises(RuntimeError, match="trained with instruction embeddings 'minilm-l6-v2' but this process uses"):
+    # another process default (here one that cannot even embed at text_dim=32) changes nothing
+    monkeypatch.setenv("PRISM_TEXT_ENCODER", "minilm")
+    task = ObservationAdapter.from_dict(adapter.to_dict())(_env_obs(demos, "demo_0", 1))["task"]
+    demo0 = ds.demo_keys.index("demo_0")
+    assert task.shape == (1, 32) and torch.equal(task[0], ds._task_embeddings[int(ds._demo_task[demo0])])
+
+
+def test_adapter_refuses_an_encoder_it_cannot_make(demos):
+    settings = _ds(demos, encoder_id="patch16").observation_adapter().to_dict()
+    settings["text_encoder"] = "minilm-l6-v2"  # MiniLM is 384-d; this adapter says text_dim=32
+    with pytest.raises(RuntimeError, match="trained with instruction embeddings 'minilm-l6-v2', which this process "
+                                           "cannot make: .*384"):
+        ObservationAdapter.from_dict(settings)(_env_obs(demos, "demo_0", 1))
+    settings["text_encoder"] = "bert-base"
+    with pytest.raises(RuntimeError, match="unknown instruction embedding 'bert-base'"):
         ObservationAdapter.from_dict(settings)(_env_obs(demos, "demo_0", 1))
 
 

@@ -175,6 +175,8 @@ def test_bad_values_name_the_field():
         RunConfig.from_dict({"train": {"lr": "fast"}})
     with pytest.raises(ConfigError, match=r"train\.precision"):
         RunConfig.from_dict({"train": {"precision": "fp8"}})
+    with pytest.raises(ConfigError, match=r"data\.text_encoder must be one of \['hash', 'minilm', 'auto'\]"):
+        RunConfig.from_dict({"data": {"text_encoder": "bert"}})
     with pytest.raises(ConfigError, match="n_heads"):
         RunConfig.from_dict({"model": {"policy": "prism", "d_model": 30, "n_heads": 4}})
     with pytest.raises(ConfigError, match="section.field=value"):

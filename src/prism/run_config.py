@@ -121,6 +121,9 @@ class DataConfig:
     state_keys: tuple[str, ...] | None = None
     cameras: tuple[str, ...] | None = None
     text_dim: int | None = None
+    # instruction embedding: "minilm", "hash" or "auto" (MiniLM if installed); None: the process
+    # default PRISM_TEXT_ENCODER (unset: auto). See prism.encoders.text
+    text_encoder: str | None = None
     in_memory: bool = False
     window_stride: int = 1
     # "every-step": a window ends at every window_stride-th control step; "cover": the fewest
@@ -140,6 +143,11 @@ class DataConfig:
             _positive_int("data", name, getattr(self, name))
         _check(self.windows in ("every-step", "cover"),
                f"data.windows must be 'every-step' or 'cover', got {self.windows!r}")
+        if self.text_encoder is not None:
+            from .encoders.text import TEXT_ENCODERS  # only when set: torch stays out of config parsing
+
+            _check(self.text_encoder in TEXT_ENCODERS,
+                   f"data.text_encoder must be one of {list(TEXT_ENCODERS)} or null, got {self.text_encoder!r}")
         _check(isinstance(self.num_workers, int) and self.num_workers >= 0,
                f"data.num_workers must be an integer >= 0, got {self.num_workers!r}")
 
@@ -150,6 +158,7 @@ class DataConfig:
                     in_memory=self.in_memory, window_stride=self.window_stride,
                     **({"windows": self.windows} if self.windows != "every-step" else {}),
                     # only when set, so a custom dataset needs just the interface's arguments
+                    **({"text_encoder": self.text_encoder} if self.text_encoder is not None else {}),
                     **({"cache_dir": self.cache_dir} if self.cache_dir is not None else {}),
                     **({"rebuild_cache": True} if self.rebuild_cache else {}))
 

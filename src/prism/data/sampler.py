@@ -109,14 +109,16 @@ class HistoryDataset(Dataset):
 
     Beyond the documented contract: ``cache_dir`` (where the feature cache lives, default
     ``<dataset>.features/``) and ``rebuild_cache`` (rebuild a stale cache instead of raising).
-    ``window(i)`` says where window i ends; ``text_encoder`` names the instruction embedding used.
+    ``text_encoder`` ("hash", "minilm", "auto"; None: the process default, see
+    ``prism.encoders.text``) picks the instruction embedding; afterwards the attribute
+    ``text_encoder`` holds its id. ``window(i)`` says where window i ends.
     """
 
     def __init__(self, path: str | Path, *, encoder_id: str | None = None, memory_steps: int,
                  memory_stride: int = 1, chunk_size: int = 32, state_keys: list[str] | None = None,
                  cameras: list[str] | None = None, text_dim: int = 384, in_memory: bool = False,
                  window_stride: int = 1, windows: str = "every-step", cache_dir: str | Path | None = None,
-                 rebuild_cache: bool = False):
+                 rebuild_cache: bool = False, text_encoder: str | None = None):
         self.path = Path(path)
         self.encoder_id = encoder_id
         self.memory_steps = _positive_int("memory_steps", memory_steps)
@@ -156,9 +158,9 @@ class HistoryDataset(Dataset):
         from ..encoders.text import encode_instructions, text_encoder_id
 
         unique = sorted(set(instructions))
-        self._task_embeddings = encode_instructions(unique, dim=self.text_dim)
+        self._task_embeddings = encode_instructions(unique, dim=self.text_dim, encoder=text_encoder)
         self._demo_task = np.array([unique.index(s) for s in instructions], dtype=np.int64)
-        self.text_encoder = text_encoder_id(self.text_dim)
+        self.text_encoder = text_encoder_id(self.text_dim, text_encoder)
 
         self._cache: FeatureCache | None = None
         self.tokens_per_camera: int | None = None
