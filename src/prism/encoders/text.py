@@ -4,15 +4,15 @@
 loaded offline on the CPU), L2-normalised 384-d sentence embeddings, with semantics across
 paraphrases. It pools a sentence into its gist: on ReMemBench's templates it maps instructions
 that differ only in a duration ("after 8 seconds" / "after 11 seconds"), or only in the burner's
-side, to cosine similarity 0.998-0.999. Needs ``dim == 384``.
+side, to cosine similarity 0.992-0.999. Needs ``dim == 384``.
 
 ``hash``: a deterministic hashed bag of words, word bigrams and character trigrams,
 L2-normalised: no download, no state, the same vector for the same string on every machine.
 Every word that differs moves its own coordinates (those pairs: cosine 0.95-0.98).
 
 ``auto`` (the default): MiniLM when it is installed and ``dim == 384``, else the hash. Neither
-choice changed closed-loop success on CookMeat or CookMeatAndVegetable (README, "What the
-instruction encoder changes"), so the default stays what the reported numbers used.
+choice changed closed-loop success on CookMeat or CookMeatAndVegetable (README, "The timing
+tasks"), so the default stays what the reported numbers used.
 
 Which encoder a run uses: ``data.text_encoder`` in the run config; when that is unset, the
 process default ``PRISM_TEXT_ENCODER`` (auto, minilm or hash; unset: auto). ``text_encoder_id``
