@@ -588,8 +588,8 @@ def test_torchrun_two_processes_train_like_one(tmp_path):
     cfg_file.write_text(cfg.to_yaml())
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone",
            "-m", "prism.train", str(cfg_file), "name=ddp"]
-    # faulthandler: a rank that aborts prints where (one rank of this test has aborted at exit, rarely,
-    # "terminate called without an active exception"; not reproduced outside pytest in 45 runs)
+    # faulthandler: a rank that aborts prints where (a rank used to abort in interpreter finalisation,
+    # rarely, "terminate called without an active exception"; ranks now end with os._exit)
     env = _subprocess_env(PYTHONFAULTHANDLER="1")
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr

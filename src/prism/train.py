@@ -669,6 +669,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    code = _run(args)
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        # A torchrun rank ends here, its process group destroyed and every file written and closed.
+        # Skipping interpreter finalisation avoids a rare abort in it ("terminate called without an
+        # active exception", SIGABRT with no Python frame): C++ threads of torch.distributed torn
+        # down during static destruction, which failed about 1 in 15 two-rank test runs.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         cfg = RunConfig.load(args.config, args.overrides)
     except (ConfigError, FileNotFoundError) as e:
