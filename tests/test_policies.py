@@ -220,6 +220,29 @@ def test_save_load_round_trip(tmp_path, name):
     assert torch.allclose(stream(q, batch), p.predict_action_chunk(batch), atol=1e-5)
 
 
+def test_normalize_language_standardises_the_instruction_and_is_saved(tmp_path):
+    torch.manual_seed(0)
+    p = small("prism", normalize_language=True).eval()
+    text_dim = p.config.text_dim
+    batch = batch_for(p, steps=3)
+    with pytest.raises(BatchError, match="'task' entry"):
+        p.set_normalization({"action": {"mean": torch.zeros(3), "std": torch.ones(3)}})
+    mean, std = torch.randn(text_dim), torch.rand(text_dim) + 0.01
+    p.set_normalization({"task": {"mean": mean, "std": std}})
+    standardised = (batch["task"] - mean) / std
+    assert torch.allclose(p._text(batch["task"], 2), standardised)
+    # the same as a policy without the switch fed the standardised embedding itself
+    plain = small("prism").eval()
+    plain.load_state_dict({k: v for k, v in p.state_dict().items() if not k.startswith("normalizer.task")})
+    assert torch.allclose(p.predict_action_chunk(batch), plain.predict_action_chunk({**batch, "task": standardised}))
+    q = prism.load_policy(p.save_pretrained(tmp_path / "p")).eval()
+    assert torch.equal(q.normalizer.task_std, p.normalizer.task_std)
+    assert torch.equal(q.predict_action_chunk(batch), p.predict_action_chunk(batch))
+    # off by default, and ignored task stats leave the embedding alone
+    plain.set_normalization({"task": {"mean": mean, "std": std}})
+    assert torch.equal(plain._text(batch["task"], 2), batch["task"])
+
+
 # ------------------------------------------------------------------------------- fairness ---
 def test_parameter_counts_within_ten_percent_of_prism_at_default_size():
     ref = prism.make_policy("prism").num_parameters()

@@ -220,6 +220,16 @@ def test_policy_overrides_build_a_policy_that_trains(demos):
     assert policy.predict_action_chunk(batch).shape == (6, 4, 5, 3)
 
 
+def test_stats_hold_the_instruction_embeddings_mean_and_std_over_demos(demos):
+    ds = _ds(demos, encoder_id="patch16")
+    task = ds.stats["task"]
+    emb = np.stack([ds._task_embeddings[int(i)].numpy() for i in ds._demo_task])
+    assert task["count"] == len(ds.demo_keys) and len(task["mean"]) == ds.text_dim
+    assert np.allclose(task["mean"], emb.mean(0), atol=1e-6)
+    std = emb.std(0)
+    assert np.allclose(task["std"], np.where(std < 1e-6, 1.0, std), atol=1e-6)
+
+
 def test_stale_cache_raises_unless_rebuild(demos):
     _ds(demos, encoder_id="patch16")
     bump_action(demos)

@@ -47,6 +47,11 @@ class PolicyConfig:
                          prefix under temporal RoPE lets attention read absolute time, a clock
                          that even a memoryless policy can use on timing tasks.
       text_dim           width of an instruction embedding (MiniLM: 384)
+      normalize_language standardise each instruction-embedding dimension by its mean / std
+                         over the training demos' instructions (saved with the model), so
+                         words that tell demos apart (a duration, a side) are not drowned by
+                         what every instruction shares; a sentence encoder maps instructions
+                         that differ in one number to cosine ~0.99
     Memory and prediction
       memory_steps       memory budget n: at step t the policy sees steps t-n+1 .. t
       chunk_size         actions predicted per step (H)
@@ -83,6 +88,7 @@ class PolicyConfig:
     use_language: bool = True
     language: str = "step"
     text_dim: int = 384
+    normalize_language: bool = False
     memory_steps: int = 64
     chunk_size: int = 32
     d_model: int = 128

@@ -349,8 +349,11 @@ class HistoryDataset(Dataset):
     def stats(self) -> dict[str, dict]:
         """Normalisation statistics over every control step of the dataset (computed once)."""
         if self._stats is None:
-            self._stats = compute_stats({"observation.state": self._state, "action": self._actions}) \
-                if self.state_dim else compute_stats({"action": self._actions})
+            arrays = {"observation.state": self._state} if self.state_dim else {}
+            arrays["action"] = self._actions
+            # one sample per demo: the instruction it was recorded with
+            arrays["task"] = self._task_embeddings.numpy()[self._demo_task]
+            self._stats = compute_stats(arrays)
         return self._stats
 
     def save_stats(self, path: str | Path) -> Path:

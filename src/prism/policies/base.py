@@ -121,9 +121,19 @@ class Normalizer(nn.Module):
         self.register_buffer("state_std", torch.ones(cfg.state_dim))
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
         self.register_buffer("action_std", torch.ones(cfg.action_dim))
+        self.language = cfg.use_language and cfg.normalize_language
+        if self.language:
+            self.register_buffer("task_mean", torch.zeros(cfg.text_dim))
+            self.register_buffer("task_std", torch.ones(cfg.text_dim))
 
     def set(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
-        for key, prefix in (("observation.state", "state"), ("action", "action")):
+        keys = [("observation.state", "state"), ("action", "action")]
+        if self.language:
+            if "task" not in stats:
+                raise BatchError("normalize_language is on but the normalization stats have no 'task' entry "
+                                 "(instruction-embedding mean / std); the training data's stats provide it")
+            keys.append(("task", "task"))
+        for key, prefix in keys:
             if key not in stats:
                 continue
             for stat in ("mean", "std"):
@@ -144,6 +154,9 @@ class Normalizer(nn.Module):
 
     def unaction(self, x: Tensor) -> Tensor:
         return x * self.action_std + self.action_mean
+
+    def task(self, x: Tensor) -> Tensor:
+        return (x - self.task_mean) / self.task_std if self.language else x
 
 
 class Policy(nn.Module):
@@ -208,7 +221,8 @@ class Policy(nn.Module):
             raise BatchError(f"'task' has shape {_shape(task)}, expected ({batch_size}, {self.config.text_dim}) "
                              f"or ({batch_size}, L, {self.config.text_dim}), or a list of {batch_size} strings")
         _check_finite("task", task)
-        return task.to(self.tokenizer.state_proj.weight.device, self.tokenizer.state_proj.weight.dtype)
+        task = task.to(self.tokenizer.state_proj.weight.device, self.tokenizer.state_proj.weight.dtype)
+        return self.normalizer.task(task)
 
     # ---------------------------------------------------------------- batch path -----------
     def _step_inputs(self, batch: Mapping[str, Any], lead: tuple[int, ...]) -> tuple[Tensor, list[Tensor]]:
