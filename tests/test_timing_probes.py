@@ -1,4 +1,5 @@
-"""benchmarks/probe_onset.py: hold -> move transitions are found where they are, and only there."""
+"""benchmarks/probe_onset.py and timing_by_duration.py: onsets are found where they are, and only there;
+trial outcomes are classified from their milestones."""
 
 from __future__ import annotations
 
@@ -7,9 +8,17 @@ from pathlib import Path
 
 import numpy as np
 
-spec = importlib.util.spec_from_file_location("probe_onset", Path(__file__).parents[1] / "benchmarks" / "probe_onset.py")
-probe = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(probe)
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+probe = _load("probe_onset")
+timing = _load("timing_by_duration")
 
 
 def test_transitions_find_each_hold_and_its_onset():
@@ -38,3 +47,12 @@ def test_summary_buckets_errors():
     s = probe.summarize(rows)["with_previous_action"]["transition 0, class 1"]
     assert (s["n"], s["early"], s["on_the_step"], s["one_late"], s["later"], s["never"]) == (6, 1, 1, 2, 1, 1)
     assert s["mean_error"] == np.mean([-2, 0, 1, 1, 3])
+
+
+def test_trial_outcomes_come_from_the_milestones():
+    on = {"burner_on": True}
+    assert timing.outcome({**on, "burner_off": True, "off_late": True}, "off", "burner_off") == "late"
+    assert timing.outcome({**on, "burner_off": True, "off_on_time": True}, "off", "burner_off") == "on_time"
+    assert timing.outcome({**on, "burner_off": False}, "off", "burner_off") == "never"
+    assert timing.outcome({"burner_on": False}, "off", "burner_off") == "never_on"
+    assert timing.outcome({**on, "veg_added": True, "add_early": True, "off_late": True}, "add", "veg_added") == "early"
