@@ -678,3 +678,21 @@ def test_trains_on_a_tiny_hdf5_file_through_history_dataset(tmp_path):
     pixels["train"]["augment"].update(brightness=[-0.1, 0.1], contrast=[0.8, 1.2])
     policy = prism.load_policy(train(RunConfig.from_dict(pixels)))
     assert policy.config.vision_encoder == "cnn" and policy.config.image_size == 8
+
+
+def test_normalize_language_takes_the_training_instructions_statistics(tmp_path):
+    from prism.data.sampler import HistoryDataset
+
+    demos = _write_tiny_demos(tmp_path / "demos.hdf5")
+    cfg = RunConfig.from_dict({
+        "name": "lang", "output_dir": str(tmp_path / "runs"),
+        "model": {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32,
+                  "memory_steps": 4, "normalize_language": True},
+        "data": {"path": str(demos), "encoder_id": "patch4", "chunk_size": 3, "text_dim": 32, "text_encoder": "hash"},
+        "train": {"max_steps": 2, "batch_size": 2, "warmup_steps": 1, "checkpoint_every": 2, "progress": False,
+                  "tensorboard": False, "device": "cpu"}})
+    policy = prism.load_policy(train(cfg))
+    ds = HistoryDataset(demos, encoder_id="patch4", memory_steps=4, chunk_size=3, text_dim=32, text_encoder="hash")
+    assert policy.config.normalize_language
+    assert torch.allclose(policy.normalizer.task_mean, torch.tensor(ds.stats["task"]["mean"], dtype=torch.float32))
+    assert torch.allclose(policy.normalizer.task_std, torch.tensor(ds.stats["task"]["std"], dtype=torch.float32))
