@@ -1,7 +1,8 @@
 """Normalisation statistics (mean / std per dimension), computed once and saved with the model.
 
 Format (what ``Policy.set_normalization`` takes): ``{"observation.state": {"mean", "std", "min",
-"max", "count"}, "action": {...}}`` with lists of floats. Dimensions that never vary (std below
+"max", "count"}, "action": {...}, "task": {...}}`` with lists of floats ("task": the instruction
+embeddings, one sample per demo, used by ``normalize_language``). Dimensions that never vary (std below
 ``MIN_STD``, e.g. the base/torso actions of a lite task) get std 1, so they normalise to 0
 instead of blowing up tiny numerical noise.
 """
