@@ -94,6 +94,7 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
                  *toy]) == 0
     grid = json.loads((reuse / "results.json").read_text())
     assert grid["data_dir"] == str(out / "data") and not (reuse / "data").exists()
+    assert grid["encoder_id"] == "patch4" and grid["recipe"] == "quickstart.yaml"  # what merge compares
     assert demo_file.stat().st_mtime_ns == before
     trained_on = yaml.safe_load((reuse / "runs" / "CookMeat-lite-prism-seed0" / "config.yaml").read_text())
     assert trained_on["data"]["path"] == str(demo_file)

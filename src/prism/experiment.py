@@ -3,11 +3,14 @@
     prism experiment grid --tasks CookMeat WashAndReturnToContainer --policies prism prism-nomem lstm \\
         --seeds 0 1 --episodes 50 --trials 20 --out outputs/grid
     prism experiment scaling --task CookMeat --n 1 2 4 8 16 32 --out outputs/scaling
+    prism experiment merge outputs/grid_a/results.json outputs/grid_b/results.json --out outputs/grid
 
 Every cell goes through the same pipeline (collect -> feature cache -> train -> closed-loop
 eval; see prism.pipeline), so cells differ only in what the grid varies. Each cell resumes.
 Outputs: ``results.json`` (every cell with trial counts), ``table.md`` (policy x category, the
-paper's layout, pooled over tasks and seeds) and, for scaling, ``scaling.png``.
+paper's layout, pooled over tasks and seeds) and, for scaling, ``scaling.png``. ``merge`` joins
+grids that split one study across machines or sessions into one table, refusing cells that
+were trained or executed differently.
 """
 
 from __future__ import annotations
@@ -126,8 +129,75 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     data = {"cells": cells, "categories": table, "markdown": md, "tasks": tasks, "policies": policies,
             "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "variant": variant, "recipe": recipe, "overrides": list(overrides), "collect_perturb": perturb,
-            "temporal_ensemble": temporal_ensemble, "data_dir": str(data_dir)}
+            "encoder_id": encoder_id, "temporal_ensemble": temporal_ensemble, "data_dir": str(data_dir)}
     write_json(out / "results.json", data)
+    print(md)
+    return data
+
+
+# What must agree for cells of different grids to share one table: how the policies were trained and
+# how they act. Evaluation seeds and trial counts may differ (each cell carries its own trials).
+MERGE_MUST_MATCH = ("variant", "episodes", "recipe", "overrides", "collect_perturb", "encoder_id",
+                    "temporal_ensemble")
+# settings that older grids did not record yet, and what they always were then
+_MERGE_DEFAULTS = {"encoder_id": "patch4", "temporal_ensemble": None}
+
+
+def _setting(grid: dict, key: str):
+    return grid.get(key, _MERGE_DEFAULTS.get(key))
+
+
+def merge_grids(paths: list[Path], out: Path) -> dict:
+    """One grid table from several finished grids' ``results.json`` (e.g. tasks split across machines)."""
+    import json
+
+    grids = []
+    for path in map(Path, paths):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such file; give the results.json that prism experiment grid wrote")
+        try:
+            grid = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path} is not valid JSON ({e}); was it truncated? rerun the grid, it resumes") from None
+        if not isinstance(grid, dict) or "cells" not in grid:
+            raise ValueError(f"{path} is not a grid's results.json (no 'cells')")
+        if "memory_steps" in grid:
+            raise ValueError(f"{path} is a memory-scaling study's results.json; merge joins grids "
+                             "(prism experiment grid)")
+        if "recipe" not in grid or "policies" not in grid:
+            raise ValueError(f"{path} is from an unfinished grid (only its cells so far, not its settings); "
+                             "rerun the same prism experiment grid command to finish it (done cells resume)")
+        grids.append((path, grid))
+    if len(grids) < 2:
+        raise ValueError("merge needs two or more results.json files")
+    (first_path, first), cells, seen = grids[0], [], {}
+    for path, grid in grids:
+        differ = [f"{k}: {_setting(first, k)!r} in {first_path} vs {_setting(grid, k)!r}" for k in MERGE_MUST_MATCH
+                  if _setting(grid, k) != _setting(first, k)]
+        if differ:
+            raise ValueError(f"{path} was trained or executed differently from {first_path}, so its cells would not "
+                             "be comparable in one table: " + "; ".join(differ))
+        for c in grid["cells"]:
+            key = (c["policy"], c["task"], c["seed"])
+            if key in seen:
+                raise ValueError(f"{c['policy']} on {c['task']} with training seed {c['seed']} is in both {seen[key]} "
+                                 f"and {path}; merging would count its trials twice (drop one of the files)")
+            seen[key] = path
+            cells.append({**c, "source": str(path)})
+    table = category_rows(cells)
+    md = category_markdown(table) + "\n" + task_markdown(cells) + "\n" + milestone_table(pooled_milestones(cells))
+    eval_settings = {str(p): {"eval_seeds": g.get("eval_seeds"), "trials": g.get("trials")} for p, g in grids}
+    if len({json.dumps(v) for v in eval_settings.values()}) > 1:
+        print("note: the grids were evaluated on different seeds or trial counts; each cell keeps its own trials, "
+              "so categories pool unequal trial counts: " + json.dumps(eval_settings))
+    data = {"cells": cells, "categories": table, "markdown": md,
+            "tasks": list(dict.fromkeys(c["task"] for c in cells)),
+            "policies": list(dict.fromkeys(c["policy"] for c in cells)),
+            "train_seeds": sorted({c["seed"] for c in cells}),
+            **{k: _setting(first, k) for k in MERGE_MUST_MATCH}, "sources": eval_settings}
+    Path(out).mkdir(parents=True, exist_ok=True)
+    write_json(Path(out) / "results.json", data)
+    (Path(out) / "table.md").write_text(md)
     print(md)
     return data
 
@@ -166,7 +236,8 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
         write_json(out / "results.json", {"cells": cells})
     data = {"task": task, "variant": variant, "policy": policy, "cells": cells, "memory_steps": memory,
             "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
-            "collect_perturb": perturb, "temporal_ensemble": temporal_ensemble, "data_dir": str(data_dir)}
+            "collect_perturb": perturb, "encoder_id": encoder_id, "temporal_ensemble": temporal_ensemble,
+            "data_dir": str(data_dir)}
     write_json(out / "results.json", data)
     plot_scaling(cells, out / "scaling.png", f"{policy} on {task}-{variant}")
     return data
@@ -231,9 +302,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--task", required=True)
     s.add_argument("--policy", default="prism")
     s.add_argument("--n", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32])
+    m = sub.add_parser("merge", help="one table from several grids' results.json (a study split across machines)")
+    m.add_argument("results", nargs="+", type=Path, help="results.json files written by prism experiment grid")
+    m.add_argument("--out", type=Path, required=True, help="folder for the merged results.json and table.md")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.experiment == "merge":
+        merge_grids(args.results, args.out)
+        print(f"wrote {args.out / 'results.json'}")
+        return 0
     common = dict(episodes=args.episodes, trials=args.trials, eval_seeds=tuple(args.eval_seeds), variant=args.variant,
                   workers=args.workers, num_envs=args.num_envs, recipe=args.recipe, overrides=args.overrides,
                   encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb,

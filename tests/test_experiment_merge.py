@@ -1,0 +1,98 @@
+"""prism experiment merge: grids split across machines become one table, and only comparable ones do."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from prism.cli import main
+from prism.experiment import merge_grids
+
+
+def _grid(tmp_path, name, cells, **settings):
+    grid = {"cells": cells, "tasks": sorted({c["task"] for c in cells}),
+            "policies": sorted({c["policy"] for c in cells}), "train_seeds": [0], "eval_seeds": [0], "episodes": 50,
+            "trials": 20, "variant": "lite", "recipe": "quickstart.yaml", "overrides": ["data.memory_stride=8"],
+            "collect_perturb": 0.15, "encoder_id": "patch4", "temporal_ensemble": None, **settings}
+    path = tmp_path / name / "results.json"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(grid))
+    return path
+
+
+def _cell(policy, task, successes, trials=20, seed=0):
+    return {"policy": policy, "task": task, "seed": seed, "successes": successes, "trials": trials,
+            "success": successes / trials, "reached_decision": trials, "milestones": {}}
+
+
+def test_merge_pools_cells_of_split_grids_into_one_table(tmp_path, capsys):
+    a = _grid(tmp_path, "a", [_cell("prism", "CookMeat", 8), _cell("prism", "WashAndReturnToContainer", 18)])
+    # an older grid: no encoder_id / temporal_ensemble recorded (they were always patch4 / off then);
+    # evaluated on two seeds, so its cell has 40 trials
+    b = _grid(tmp_path, "b", [_cell("prism", "CookMeatAndVegetable", 4, trials=40)], eval_seeds=[1, 0])
+    raw = json.loads(b.read_text())
+    del raw["encoder_id"], raw["temporal_ensemble"]
+    b.write_text(json.dumps(raw))
+
+    data = merge_grids([a, b], tmp_path / "merged")
+    prospective = data["categories"]["prism"]["prospective"]
+    assert (prospective["successes"], prospective["trials"]) == (12, 60)
+    assert data["categories"]["prism"]["average"]["success"] == pytest.approx((0.9 + 0.2) / 2)
+    assert data["tasks"] == ["CookMeat", "WashAndReturnToContainer", "CookMeatAndVegetable"]
+    assert data["cells"][2]["source"] == str(b)
+    assert data["sources"][str(b)]["eval_seeds"] == [1, 0]
+    assert "different seeds or trial counts" in capsys.readouterr().out
+    saved = json.loads((tmp_path / "merged" / "results.json").read_text())
+    assert saved["categories"] == data["categories"]
+    assert "| CookMeatAndVegetable | 0.10 (4/40" in (tmp_path / "merged" / "table.md").read_text()
+
+
+def test_merge_refuses_grids_trained_differently(tmp_path):
+    a = _grid(tmp_path, "a", [_cell("prism", "CookMeat", 8)])
+    b = _grid(tmp_path, "b", [_cell("prism", "RetrieveOil", 2)],
+              overrides=["data.memory_stride=8", "model.prev_action_drop=1.0"])
+    with pytest.raises(ValueError, match="trained or executed differently.*overrides"):
+        merge_grids([a, b], tmp_path / "merged")
+    c = _grid(tmp_path, "c", [_cell("prism", "RetrieveOil", 2)], temporal_ensemble=0.1)
+    with pytest.raises(ValueError, match="temporal_ensemble: None .* vs 0.1"):
+        merge_grids([a, c], tmp_path / "merged")
+    assert not (tmp_path / "merged").exists()
+
+
+def test_merge_refuses_double_counting_and_unfinished_or_foreign_files(tmp_path):
+    a = _grid(tmp_path, "a", [_cell("prism", "CookMeat", 8)])
+    b = _grid(tmp_path, "b", [_cell("prism", "CookMeat", 5)])
+    with pytest.raises(ValueError, match="training seed 0 is in both .* count its trials twice"):
+        merge_grids([a, b], tmp_path / "merged")
+    # a second training seed of the same cell is not a duplicate
+    c = _grid(tmp_path, "c", [_cell("prism", "CookMeat", 5, seed=1)])
+    assert merge_grids([a, c], tmp_path / "merged")["categories"]["prism"]["prospective"]["successes"] == 13
+
+    unfinished = tmp_path / "u" / "results.json"
+    unfinished.parent.mkdir()
+    unfinished.write_text(json.dumps({"cells": [_cell("prism", "RetrieveOil", 1)]}))
+    with pytest.raises(ValueError, match="unfinished grid"):
+        merge_grids([a, unfinished], tmp_path / "m2")
+    truncated = tmp_path / "t.json"
+    truncated.write_text(a.read_text()[:40])
+    with pytest.raises(ValueError, match="not valid JSON.*truncated"):
+        merge_grids([a, truncated], tmp_path / "m2")
+    scaling = tmp_path / "s.json"
+    scaling.write_text(json.dumps({"cells": [], "memory_steps": [1, 2], "policy": "prism"}))
+    with pytest.raises(ValueError, match="memory-scaling study"):
+        merge_grids([a, scaling], tmp_path / "m2")
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        merge_grids([a, tmp_path / "missing.json"], tmp_path / "m2")
+    with pytest.raises(ValueError, match="two or more"):
+        merge_grids([a], tmp_path / "m2")
+
+
+def test_merge_from_the_command_line(tmp_path):
+    a = _grid(tmp_path, "a", [_cell("prism", "CookMeat", 8), _cell("prism-nomem", "CookMeat", 2)])
+    b = _grid(tmp_path, "b", [_cell("prism", "RetrieveOil", 4), _cell("prism-nomem", "RetrieveOil", 3)])
+    assert main(["experiment", "merge", str(a), str(b), "--out", str(tmp_path / "m")]) == 0
+    md = (tmp_path / "m" / "table.md").read_text()
+    assert "| policy | prospective | spatial | average |" in md
+    assert "| prism | 0.40 (8/20) | 0.20 (4/20) | 0.30 |" in md
+    assert "| prism-nomem | 0.10 (2/20) | 0.15 (3/20) | 0.12 |" in md
