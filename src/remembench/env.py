@@ -181,6 +181,9 @@ class RememEnv(gym.Env):
         return np.array(self.sim_env.sim.get_state().flatten())
 
     def set_state(self, state) -> None:
+        """Restore the physics (robomimic's ``states``: time, qpos, qvel) and the fixtures' look. The
+        task's own progress (milestones reached, burner / timer bookkeeping) is not part of the state:
+        replaying a mid-episode state is for rendering and inspection, not for resuming a trial."""
         state = np.asarray(state, dtype=np.float64)
         expected = self.get_state().shape
         if state.shape != expected:
