@@ -96,3 +96,46 @@ def test_merge_from_the_command_line(tmp_path):
     assert "| policy | prospective | spatial | average |" in md
     assert "| prism | 0.40 (8/20) | 0.20 (4/20) | 0.30 |" in md
     assert "| prism-nomem | 0.10 (2/20) | 0.15 (3/20) | 0.12 |" in md
+
+
+def _saved_policy(tmp_path, name, text_encoder="minilm-l6-v2", **config):
+    folder = tmp_path / "runs" / name / "policy"
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(
+        {"policy": "prism", "config_class": "PrismConfig",
+         "config": {"d_model": 128, "prev_action_drop": 0.0, "action_dim": 11, "state_dim": 23, **config}}))
+    (folder / "observation_adapter.json").write_text(json.dumps({"encoder_id": "patch4", "text_encoder": text_encoder}))
+    return str(folder)
+
+
+def test_merge_checks_the_saved_policies_where_they_are_on_this_machine(tmp_path):
+    """The override list cannot show an instruction encoder picked by PRISM_TEXT_ENCODER or "auto";
+    the saved policies can, so cells of one policy must have been trained with the same settings."""
+    cook = _cell("prism", "CookMeat", 8) | {"checkpoint": _saved_policy(tmp_path, "cook")}
+    oil = _cell("prism", "RetrieveOil", 2) | {"checkpoint": _saved_policy(tmp_path, "oil", text_encoder="hash-384")}
+    a, b = _grid(tmp_path, "a", [cook]), _grid(tmp_path, "b", [oil])
+    with pytest.raises(ValueError, match="other settings .*text_encoder: 'minilm-l6-v2' vs 'hash-384'"):
+        merge_grids([a, b], tmp_path / "merged")
+    # a different action or state size follows from the task, not from the recipe; a missing
+    # checkpoint (results copied to another machine) is not checked
+    fruit = _cell("prism", "RetrieveFruit", 5) | {"checkpoint": _saved_policy(tmp_path, "fruit", action_dim=12)}
+    gone = _cell("prism", "RelocateBowls", 0) | {"checkpoint": str(tmp_path / "elsewhere" / "policy")}
+    c = _grid(tmp_path, "c", [fruit, gone])
+    assert len(merge_grids([a, c], tmp_path / "merged")["cells"]) == 3
+    drop = _cell("prism", "RetrieveOil", 2) | {"checkpoint": _saved_policy(tmp_path, "drop", prev_action_drop=1.0)}
+    with pytest.raises(ValueError, match="prev_action_drop: 0.0 vs 1.0"):
+        merge_grids([a, _grid(tmp_path, "d", [drop])], tmp_path / "merged")
+
+
+def test_merge_keeps_chosen_policies_and_ignores_override_order(tmp_path):
+    a = _grid(tmp_path, "a", [_cell("prism", "CookMeat", 8), _cell("prism-nomem", "CookMeat", 1)],
+              overrides=["data.memory_stride=8", "data.text_encoder=minilm"])
+    b = _grid(tmp_path, "b", [_cell("prism", "RetrieveOil", 2)],
+              overrides=["data.text_encoder=minilm", "data.memory_stride=8"])
+    data = merge_grids([a, b], tmp_path / "merged", policies=["prism"])
+    assert data["policies"] == ["prism"] and list(data["categories"]) == ["prism"]
+    with pytest.raises(ValueError, match="no cells of"):
+        merge_grids([a, b], tmp_path / "merged", policies=["lstm"])
+    c = _grid(tmp_path, "c", [_cell("prism", "RetrieveFruit", 2)], overrides=["data.memory_stride=4"])
+    with pytest.raises(ValueError, match="overrides"):
+        merge_grids([a, c], tmp_path / "merged")

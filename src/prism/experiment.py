@@ -144,11 +144,36 @@ _MERGE_DEFAULTS = {"encoder_id": "patch4", "temporal_ensemble": None}
 
 
 def _setting(grid: dict, key: str):
-    return grid.get(key, _MERGE_DEFAULTS.get(key))
+    value = grid.get(key, _MERGE_DEFAULTS.get(key))
+    if key == "overrides" and value is not None:  # key=value pairs: the order of distinct keys does not matter
+        value = dict(o.split("=", 1) if "=" in o else (o, None) for o in value)
+    return value
 
 
-def merge_grids(paths: list[Path], out: Path) -> dict:
-    """One grid table from several finished grids' ``results.json`` (e.g. tasks split across machines)."""
+# model settings that follow from the task's data rather than from the recipe
+_TASK_DERIVED = ("action_dim", "state_dim")
+
+
+def _saved_recipe(checkpoint: str | None) -> dict | None:
+    """The resolved settings a saved policy was trained with (its model config and instruction
+    embedding), or None where the checkpoint folder is not on this machine. They catch what the
+    override list cannot, e.g. an instruction encoder picked by PRISM_TEXT_ENCODER or by "auto"."""
+    import json
+
+    folder = Path(checkpoint) if checkpoint else None
+    if folder is None or not (folder / "config.json").is_file():
+        return None
+    config = json.loads((folder / "config.json").read_text()).get("config", {})
+    recipe = {k: v for k, v in config.items() if k not in _TASK_DERIVED}
+    adapter = folder / "observation_adapter.json"
+    if adapter.is_file():
+        recipe["text_encoder"] = json.loads(adapter.read_text()).get("text_encoder")
+    return recipe
+
+
+def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None) -> dict:
+    """One grid table from several finished grids' ``results.json`` (e.g. tasks split across machines);
+    ``policies``: keep only these policies' cells."""
     import json
 
     grids = []
@@ -178,12 +203,28 @@ def merge_grids(paths: list[Path], out: Path) -> dict:
             raise ValueError(f"{path} was trained or executed differently from {first_path}, so its cells would not "
                              "be comparable in one table: " + "; ".join(differ))
         for c in grid["cells"]:
+            if policies is not None and c["policy"] not in policies:
+                continue
             key = (c["policy"], c["task"], c["seed"])
             if key in seen:
                 raise ValueError(f"{c['policy']} on {c['task']} with training seed {c['seed']} is in both {seen[key]} "
                                  f"and {path}; merging would count its trials twice (drop one of the files)")
             seen[key] = path
             cells.append({**c, "source": str(path)})
+    if not cells:
+        raise ValueError(f"no cells of {policies} in these grids" if policies else "these grids have no cells")
+    recipes: dict[str, tuple[dict, dict]] = {}
+    for c in cells:
+        recipe = _saved_recipe(c.get("checkpoint"))
+        if recipe is None:
+            continue
+        first_cell, first_recipe = recipes.setdefault(c["policy"], (c, recipe))
+        differ = sorted(k for k in recipe.keys() | first_recipe.keys() if recipe.get(k) != first_recipe.get(k))
+        if differ:
+            raise ValueError(
+                f"{c['policy']} on {c['task']} ({c['source']}) was trained with other settings than on "
+                f"{first_cell['task']} ({first_cell['source']}): " +
+                "; ".join(f"{k}: {first_recipe.get(k)!r} vs {recipe.get(k)!r}" for k in differ))
     table = category_rows(cells)
     md = category_markdown(table) + "\n" + task_markdown(cells) + "\n" + milestone_table(pooled_milestones(cells))
     eval_settings = {str(p): {"eval_seeds": g.get("eval_seeds"), "trials": g.get("trials")} for p, g in grids}
@@ -305,11 +346,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m = sub.add_parser("merge", help="one table from several grids' results.json (a study split across machines)")
     m.add_argument("results", nargs="+", type=Path, help="results.json files written by prism experiment grid")
     m.add_argument("--out", type=Path, required=True, help="folder for the merged results.json and table.md")
+    m.add_argument("--policies", nargs="+", help="keep only these policies' cells (default: all)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.experiment == "merge":
-        merge_grids(args.results, args.out)
+        merge_grids(args.results, args.out, policies=args.policies)
         print(f"wrote {args.out / 'results.json'}")
         return 0
     common = dict(episodes=args.episodes, trials=args.trials, eval_seeds=tuple(args.eval_seeds), variant=args.variant,
