@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
+import yaml
 
 from prism.cli import main
-from prism.experiment import merge_grids
+from prism.grid_merge import merge_grids
 
 
 def _grid(tmp_path, name, cells, **settings):
@@ -52,7 +53,7 @@ def test_merge_refuses_grids_trained_differently(tmp_path):
     a = _grid(tmp_path, "a", [_cell("prism", "CookMeat", 8)])
     b = _grid(tmp_path, "b", [_cell("prism", "RetrieveOil", 2)],
               overrides=["data.memory_stride=8", "model.prev_action_drop=1.0"])
-    with pytest.raises(ValueError, match="trained or executed differently.*overrides"):
+    with pytest.raises(ValueError, match="trained differently.*overrides"):
         merge_grids([a, b], tmp_path / "merged")
     c = _grid(tmp_path, "c", [_cell("prism", "RetrieveOil", 2)], temporal_ensemble=0.1)
     with pytest.raises(ValueError, match="temporal_ensemble: None .* vs 0.1"):
@@ -98,9 +99,13 @@ def test_merge_from_the_command_line(tmp_path):
     assert "| prism-nomem | 0.10 (2/20) | 0.15 (3/20) | 0.12 |" in md
 
 
-def _saved_policy(tmp_path, name, text_encoder="minilm-l6-v2", **config):
+def _saved_policy(tmp_path, name, text_encoder="minilm-l6-v2", max_steps=2000, **config):
+    """A run folder as prism train leaves it: config.yaml (the resolved run config) and policy/."""
     folder = tmp_path / "runs" / name / "policy"
     folder.mkdir(parents=True)
+    (folder.parent / "config.yaml").write_text(yaml.safe_dump(
+        {"name": name, "output_dir": str(tmp_path / "runs"), "seed": 0, "model": {"policy": "prism"},
+         "data": {"path": f"{name}.hdf5", "memory_stride": 8}, "train": {"max_steps": max_steps, "progress": True}}))
     (folder / "config.json").write_text(json.dumps(
         {"policy": "prism", "config_class": "PrismConfig",
          "config": {"d_model": 128, "prev_action_drop": 0.0, "action_dim": 11, "state_dim": 23, **config}}))
@@ -139,3 +144,19 @@ def test_merge_keeps_chosen_policies_and_ignores_override_order(tmp_path):
     c = _grid(tmp_path, "c", [_cell("prism", "RetrieveFruit", 2)], overrides=["data.memory_stride=4"])
     with pytest.raises(ValueError, match="overrides"):
         merge_grids([a, c], tmp_path / "merged")
+
+
+def test_merge_trusts_the_saved_runs_over_the_override_lists(tmp_path):
+    """data.text_encoder=minilm written out, or left to "auto" (which picked MiniLM): the same training,
+    so the grids merge; the same override lists but one run trained longer: refused."""
+    cook = _cell("prism", "CookMeat", 8) | {"checkpoint": _saved_policy(tmp_path, "cook")}
+    # a policy saved before normalize_language existed reads as its default (False)
+    oil = _cell("prism", "RetrieveOil", 2) | {"checkpoint": _saved_policy(tmp_path, "oil", normalize_language=False)}
+    a = _grid(tmp_path, "a", [cook], overrides=["data.memory_stride=8"])
+    b = _grid(tmp_path, "b", [oil], overrides=["data.memory_stride=8", "data.text_encoder=minilm"])
+    data = merge_grids([a, b], tmp_path / "merged")
+    assert data["checked_on_saved_runs"] and data["overrides"] is None
+    assert data["sources"][str(b)]["overrides"] == ["data.memory_stride=8", "data.text_encoder=minilm"]
+    long = _cell("prism", "RetrieveFruit", 2) | {"checkpoint": _saved_policy(tmp_path, "long", max_steps=4000)}
+    with pytest.raises(ValueError, match="train.max_steps: 2000 vs 4000"):
+        merge_grids([a, _grid(tmp_path, "c", [long], overrides=["data.memory_stride=8"])], tmp_path / "m2")

@@ -135,114 +135,6 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     return data
 
 
-# What must agree for cells of different grids to share one table: how the policies were trained and
-# how they act. Evaluation seeds and trial counts may differ (each cell carries its own trials).
-MERGE_MUST_MATCH = ("variant", "episodes", "recipe", "overrides", "collect_perturb", "encoder_id",
-                    "temporal_ensemble")
-# settings that older grids did not record yet, and what they always were then
-_MERGE_DEFAULTS = {"encoder_id": "patch4", "temporal_ensemble": None}
-
-
-def _setting(grid: dict, key: str):
-    value = grid.get(key, _MERGE_DEFAULTS.get(key))
-    if key == "overrides" and value is not None:  # key=value pairs: the order of distinct keys does not matter
-        value = dict(o.split("=", 1) if "=" in o else (o, None) for o in value)
-    return value
-
-
-# model settings that follow from the task's data rather than from the recipe
-_TASK_DERIVED = ("action_dim", "state_dim")
-
-
-def _saved_recipe(checkpoint: str | None) -> dict | None:
-    """The resolved settings a saved policy was trained with (its model config and instruction
-    embedding), or None where the checkpoint folder is not on this machine. They catch what the
-    override list cannot, e.g. an instruction encoder picked by PRISM_TEXT_ENCODER or by "auto"."""
-    import json
-
-    folder = Path(checkpoint) if checkpoint else None
-    if folder is None or not (folder / "config.json").is_file():
-        return None
-    config = json.loads((folder / "config.json").read_text()).get("config", {})
-    recipe = {k: v for k, v in config.items() if k not in _TASK_DERIVED}
-    adapter = folder / "observation_adapter.json"
-    if adapter.is_file():
-        recipe["text_encoder"] = json.loads(adapter.read_text()).get("text_encoder")
-    return recipe
-
-
-def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None) -> dict:
-    """One grid table from several finished grids' ``results.json`` (e.g. tasks split across machines);
-    ``policies``: keep only these policies' cells."""
-    import json
-
-    grids = []
-    for path in map(Path, paths):
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: no such file; give the results.json that prism experiment grid wrote")
-        try:
-            grid = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path} is not valid JSON ({e}); was it truncated? rerun the grid, it resumes") from None
-        if not isinstance(grid, dict) or "cells" not in grid:
-            raise ValueError(f"{path} is not a grid's results.json (no 'cells')")
-        if "memory_steps" in grid:
-            raise ValueError(f"{path} is a memory-scaling study's results.json; merge joins grids "
-                             "(prism experiment grid)")
-        if "recipe" not in grid or "policies" not in grid:
-            raise ValueError(f"{path} is from an unfinished grid (only its cells so far, not its settings); "
-                             "rerun the same prism experiment grid command to finish it (done cells resume)")
-        grids.append((path, grid))
-    if len(grids) < 2:
-        raise ValueError("merge needs two or more results.json files")
-    (first_path, first), cells, seen = grids[0], [], {}
-    for path, grid in grids:
-        differ = [f"{k}: {_setting(first, k)!r} in {first_path} vs {_setting(grid, k)!r}" for k in MERGE_MUST_MATCH
-                  if _setting(grid, k) != _setting(first, k)]
-        if differ:
-            raise ValueError(f"{path} was trained or executed differently from {first_path}, so its cells would not "
-                             "be comparable in one table: " + "; ".join(differ))
-        for c in grid["cells"]:
-            if policies is not None and c["policy"] not in policies:
-                continue
-            key = (c["policy"], c["task"], c["seed"])
-            if key in seen:
-                raise ValueError(f"{c['policy']} on {c['task']} with training seed {c['seed']} is in both {seen[key]} "
-                                 f"and {path}; merging would count its trials twice (drop one of the files)")
-            seen[key] = path
-            cells.append({**c, "source": str(path)})
-    if not cells:
-        raise ValueError(f"no cells of {policies} in these grids" if policies else "these grids have no cells")
-    recipes: dict[str, tuple[dict, dict]] = {}
-    for c in cells:
-        recipe = _saved_recipe(c.get("checkpoint"))
-        if recipe is None:
-            continue
-        first_cell, first_recipe = recipes.setdefault(c["policy"], (c, recipe))
-        differ = sorted(k for k in recipe.keys() | first_recipe.keys() if recipe.get(k) != first_recipe.get(k))
-        if differ:
-            raise ValueError(
-                f"{c['policy']} on {c['task']} ({c['source']}) was trained with other settings than on "
-                f"{first_cell['task']} ({first_cell['source']}): " +
-                "; ".join(f"{k}: {first_recipe.get(k)!r} vs {recipe.get(k)!r}" for k in differ))
-    table = category_rows(cells)
-    md = category_markdown(table) + "\n" + task_markdown(cells) + "\n" + milestone_table(pooled_milestones(cells))
-    eval_settings = {str(p): {"eval_seeds": g.get("eval_seeds"), "trials": g.get("trials")} for p, g in grids}
-    if len({json.dumps(v) for v in eval_settings.values()}) > 1:
-        print("note: the grids were evaluated on different seeds or trial counts; each cell keeps its own trials, "
-              "so categories pool unequal trial counts: " + json.dumps(eval_settings))
-    data = {"cells": cells, "categories": table, "markdown": md,
-            "tasks": list(dict.fromkeys(c["task"] for c in cells)),
-            "policies": list(dict.fromkeys(c["policy"] for c in cells)),
-            "train_seeds": sorted({c["seed"] for c in cells}),
-            **{k: _setting(first, k) for k in MERGE_MUST_MATCH}, "sources": eval_settings}
-    Path(out).mkdir(parents=True, exist_ok=True)
-    write_json(Path(out) / "results.json", data)
-    (Path(out) / "table.md").write_text(md)
-    print(md)
-    return data
-
-
 def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism", seeds: list[int] = (0,),
                 episodes: int, trials: int, eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2,
                 num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
@@ -351,6 +243,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.experiment == "merge":
+        from .grid_merge import merge_grids
+
         merge_grids(args.results, args.out, policies=args.policies)
         print(f"wrote {args.out / 'results.json'}")
         return 0

@@ -1,0 +1,158 @@
+"""``prism experiment merge``: one table from grids that split a study across machines or sessions.
+
+Cells may share a table only if their policies were trained and executed the same way. Where the
+runs are on this machine that is checked on what was actually run: each run's resolved training
+config (``config.yaml``) and its saved policy (model config and the instruction embedding it was
+trained with), so an encoder picked by ``auto`` or ``PRISM_TEXT_ENCODER`` cannot slip through.
+Where a run is not here (results copied from elsewhere), the grids' recipe and override lists must
+match instead. Evaluation seeds and trial counts may differ: each cell keeps its own trials.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import yaml
+
+from .evaluation.report import milestone_table, write_json
+from .experiment import category_markdown, category_rows, pooled_milestones, task_markdown
+
+# grid settings every merged grid must share: the data and how the policies act
+MUST_MATCH = ("variant", "episodes", "collect_perturb", "encoder_id", "temporal_ensemble")
+# how the policies were trained, as the grid states it (checked when a run is not on this machine)
+TRAINING = ("recipe", "overrides")
+# settings that older grids did not record yet, and what they always were then
+_DEFAULTS = {"encoder_id": "patch4", "temporal_ensemble": None}
+# run settings that name the run or follow from its task, or only change how it reports progress;
+# data.text_encoder is compared as resolved (the saved policy's), not as requested
+_PER_RUN = {"name", "output_dir", "seed", "data.path", "data.text_encoder", "train.progress",
+            "train.tensorboard", "train.log_every", "train.checkpoint_every", "train.keep_checkpoints",
+            "model.action_dim", "model.state_dim"}
+
+
+def _setting(grid: dict, key: str):
+    value = grid.get(key, _DEFAULTS.get(key))
+    if key == "overrides" and value is not None:  # key=value pairs: the order of distinct keys does not matter
+        value = dict(o.split("=", 1) if "=" in o else (o, None) for o in value)
+    return value
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def saved_recipe(checkpoint: str | None) -> dict | None:
+    """What a run was trained with, resolved: its config.yaml and its saved policy's model config and
+    instruction embedding; None where the run's folder is not on this machine."""
+    from .policies.registry import policy_spec
+    from .run_config import RunConfig
+
+    policy = Path(checkpoint) if checkpoint else None
+    if policy is None or not (policy / "config.json").is_file() or not (policy.parent / "config.yaml").is_file():
+        return None
+    # through the config classes, so a field added after a run was made reads as its default
+    run = RunConfig.from_dict(yaml.safe_load((policy.parent / "config.yaml").read_text()) or {}).to_dict()
+    run.pop("model")  # the saved policy's resolved config below says what the model was
+    meta = json.loads((policy / "config.json").read_text())
+    model = policy_spec(meta["policy"]).config_class.from_dict(meta.get("config", {})).to_dict()
+    recipe = _flatten(run)
+    recipe.update(_flatten({"policy": meta["policy"], **model}, "policy."))
+    adapter = policy / "observation_adapter.json"
+    if adapter.is_file():
+        recipe["policy.text_encoder"] = json.loads(adapter.read_text()).get("text_encoder")
+    return {k: v for k, v in recipe.items()
+            if k not in _PER_RUN and k.removeprefix("policy.") not in ("action_dim", "state_dim")}
+
+
+def _load(path: Path) -> dict:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file; give the results.json that prism experiment grid wrote")
+    try:
+        grid = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON ({e}); was it truncated? rerun the grid, it resumes") from None
+    if not isinstance(grid, dict) or "cells" not in grid:
+        raise ValueError(f"{path} is not a grid's results.json (no 'cells')")
+    if "memory_steps" in grid:
+        raise ValueError(f"{path} is a memory-scaling study's results.json; merge joins grids (prism experiment grid)")
+    if "recipe" not in grid or "policies" not in grid:
+        raise ValueError(f"{path} is from an unfinished grid (only its cells so far, not its settings); "
+                         "rerun the same prism experiment grid command to finish it (done cells resume)")
+    return grid
+
+
+def _differences(a: dict, b: dict, keys) -> list[str]:
+    return [f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in sorted(keys) if a.get(k) != b.get(k)]
+
+
+def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None) -> dict:
+    """Join finished grids' ``results.json`` into ``out/results.json`` and ``out/table.md``;
+    ``policies``: keep only these policies' cells."""
+    grids = [(Path(p), _load(Path(p))) for p in paths]
+    if len(grids) < 2:
+        raise ValueError("merge needs two or more results.json files")
+    (first_path, first), cells, seen = grids[0], [], {}
+    for path, grid in grids:
+        differ = [f"{k}: {_setting(first, k)!r} in {first_path} vs {_setting(grid, k)!r}" for k in MUST_MATCH
+                  if _setting(grid, k) != _setting(first, k)]
+        if differ:
+            raise ValueError(f"{path} collected or executed differently from {first_path}, so its cells would not "
+                             "be comparable in one table: " + "; ".join(differ))
+        for c in grid["cells"]:
+            if policies is not None and c["policy"] not in policies:
+                continue
+            key = (c["policy"], c["task"], c["seed"])
+            if key in seen:
+                raise ValueError(f"{c['policy']} on {c['task']} with training seed {c['seed']} is in both {seen[key]} "
+                                 f"and {path}; merging would count its trials twice (drop one of the files)")
+            seen[key] = path
+            cells.append({**c, "source": str(path)})
+    if not cells:
+        raise ValueError(f"no cells of {policies} in these grids" if policies else "these grids have no cells")
+
+    recipes = [saved_recipe(c.get("checkpoint")) for c in cells]
+    if None in recipes:  # some runs are elsewhere: the grids' own statement of the training must agree
+        for path, grid in grids:
+            differ = [f"{k}: {_setting(first, k)!r} in {first_path} vs {_setting(grid, k)!r}" for k in TRAINING
+                      if _setting(grid, k) != _setting(first, k)]
+            if differ:
+                raise ValueError(f"{path} was trained differently from {first_path}, so its cells would not be "
+                                 "comparable in one table: " + "; ".join(differ))
+    firsts: dict[str, tuple[dict, dict]] = {}
+    for c, recipe in zip(cells, recipes):
+        if recipe is None:
+            continue
+        first_cell, first_recipe = firsts.setdefault(c["policy"], (c, recipe))
+        differ = _differences(first_recipe, recipe, first_recipe.keys() | recipe.keys())
+        if differ:
+            raise ValueError(f"{c['policy']} on {c['task']} ({c['source']}) was trained with other settings than on "
+                             f"{first_cell['task']} ({first_cell['source']}): " + "; ".join(differ))
+
+    table = category_rows(cells)
+    md = category_markdown(table) + "\n" + task_markdown(cells) + "\n" + milestone_table(pooled_milestones(cells))
+    sources = {str(p): {"eval_seeds": g.get("eval_seeds"), "trials": g.get("trials"),
+                        "overrides": g.get("overrides")} for p, g in grids}
+    if len({json.dumps([v["eval_seeds"], v["trials"]]) for v in sources.values()}) > 1:
+        print("note: the grids were evaluated on different seeds or trial counts; each cell keeps its own trials, "
+              "so categories pool unequal trial counts")
+    data = {"cells": cells, "categories": table, "markdown": md,
+            "tasks": list(dict.fromkeys(c["task"] for c in cells)),
+            "policies": list(dict.fromkeys(c["policy"] for c in cells)),
+            "train_seeds": sorted({c["seed"] for c in cells}),
+            **{k: _setting(first, k) for k in MUST_MATCH},
+            # the grids' own statement where they agree (None where only the saved runs showed them equal)
+            **{k: first.get(k) if all(_setting(g, k) == _setting(first, k) for _, g in grids) else None
+               for k in TRAINING},
+            "checked_on_saved_runs": None not in recipes, "sources": sources}
+    Path(out).mkdir(parents=True, exist_ok=True)
+    write_json(Path(out) / "results.json", data)
+    (Path(out) / "table.md").write_text(md)
+    print(md)
+    return data
