@@ -92,6 +92,14 @@ def _differences(a: dict, b: dict, keys) -> list[str]:
     return [f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in sorted(keys) if a.get(k) != b.get(k)]
 
 
+def _require_same(first_path: Path, first: dict, path: Path, grid: dict, keys, what: str) -> None:
+    differ = [f"{k}: {_setting(first, k)!r} in {first_path} vs {_setting(grid, k)!r}" for k in keys
+              if _setting(grid, k) != _setting(first, k)]
+    if differ:
+        raise ValueError(f"{path} was {what} differently from {first_path}, so its cells would not be comparable "
+                         "in one table: " + "; ".join(differ))
+
+
 def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None) -> dict:
     """Join finished grids' ``results.json`` into ``out/results.json`` and ``out/table.md``;
     ``policies``: keep only these policies' cells."""
@@ -100,11 +108,7 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
         raise ValueError("merge needs two or more results.json files")
     (first_path, first), cells, seen = grids[0], [], {}
     for path, grid in grids:
-        differ = [f"{k}: {_setting(first, k)!r} in {first_path} vs {_setting(grid, k)!r}" for k in MUST_MATCH
-                  if _setting(grid, k) != _setting(first, k)]
-        if differ:
-            raise ValueError(f"{path} collected or executed differently from {first_path}, so its cells would not "
-                             "be comparable in one table: " + "; ".join(differ))
+        _require_same(first_path, first, path, grid, MUST_MATCH, "collected or executed")
         for c in grid["cells"]:
             if policies is not None and c["policy"] not in policies:
                 continue
@@ -120,11 +124,7 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
     recipes = [saved_recipe(c.get("checkpoint")) for c in cells]
     if None in recipes:  # some runs are elsewhere: the grids' own statement of the training must agree
         for path, grid in grids:
-            differ = [f"{k}: {_setting(first, k)!r} in {first_path} vs {_setting(grid, k)!r}" for k in TRAINING
-                      if _setting(grid, k) != _setting(first, k)]
-            if differ:
-                raise ValueError(f"{path} was trained differently from {first_path}, so its cells would not be "
-                                 "comparable in one table: " + "; ".join(differ))
+            _require_same(first_path, first, path, grid, TRAINING, "trained")
     firsts: dict[str, tuple[dict, dict]] = {}
     for c, recipe in zip(cells, recipes):
         if recipe is None:
