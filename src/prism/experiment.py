@@ -95,6 +95,12 @@ def pooled_milestones(cells: list[dict]) -> list[dict]:
     return list(pooled.values())
 
 
+def grid_tables(cells: list[dict]) -> tuple[dict, str]:
+    """The category table and the markdown of a grid's cells (categories, tasks, milestones)."""
+    table = category_rows(cells)
+    return table, category_markdown(table) + "\n" + task_markdown(cells) + "\n" + milestone_table(pooled_milestones(cells))
+
+
 def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path, *, episodes: int, trials: int,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
@@ -123,8 +129,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
             cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval))
             print(f"{name}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
             write_json(out / "results.json", {"cells": cells})
-    table = category_rows(cells)
-    md = category_markdown(table) + "\n" + task_markdown(cells) + "\n" + milestone_table(pooled_milestones(cells))
+    table, md = grid_tables(cells)
     (out / "table.md").write_text(md)
     data = {"cells": cells, "categories": table, "markdown": md, "tasks": tasks, "policies": policies,
             "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,

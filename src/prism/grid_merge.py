@@ -13,10 +13,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import yaml
-
-from .evaluation.report import milestone_table, write_json
-from .experiment import category_markdown, category_rows, pooled_milestones, task_markdown
+from .evaluation.report import write_json
+from .experiment import grid_tables
 
 # grid settings every merged grid must share: the data and how the policies act
 MUST_MATCH = ("variant", "episodes", "collect_perturb", "encoder_id", "temporal_ensemble")
@@ -24,11 +22,9 @@ MUST_MATCH = ("variant", "episodes", "collect_perturb", "encoder_id", "temporal_
 TRAINING = ("recipe", "overrides")
 # settings that older grids did not record yet, and what they always were then
 _DEFAULTS = {"encoder_id": "patch4", "temporal_ensemble": None}
-# run settings that name the run or follow from its task, or only change how it reports progress;
-# data.text_encoder is compared as resolved (the saved policy's), not as requested
-_PER_RUN = {"name", "output_dir", "seed", "data.path", "data.text_encoder", "train.progress",
-            "train.tensorboard", "train.log_every", "train.checkpoint_every", "train.keep_checkpoints",
-            "model.action_dim", "model.state_dim"}
+# run settings that name the run or follow from its task (data.text_encoder is compared as resolved,
+# the saved policy's, not as requested); train.py's RESUMABLE_CHANGES, which do not change a result, too
+_PER_RUN = {"name", "seed", "data.path", "data.text_encoder", "policy.action_dim", "policy.state_dim"}
 
 
 def _setting(grid: dict, key: str):
@@ -38,37 +34,26 @@ def _setting(grid: dict, key: str):
     return value
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def saved_recipe(checkpoint: str | None) -> dict | None:
     """What a run was trained with, resolved: its config.yaml and its saved policy's model config and
     instruction embedding; None where the run's folder is not on this machine."""
     from .policies.registry import policy_spec
     from .run_config import RunConfig
+    from .train import RESUMABLE_CHANGES, flatten_config
 
     policy = Path(checkpoint) if checkpoint else None
     if policy is None or not (policy / "config.json").is_file() or not (policy.parent / "config.yaml").is_file():
         return None
     # through the config classes, so a field added after a run was made reads as its default
-    run = RunConfig.from_dict(yaml.safe_load((policy.parent / "config.yaml").read_text()) or {}).to_dict()
+    run = RunConfig.load(policy.parent / "config.yaml").to_dict()
     run.pop("model")  # the saved policy's resolved config below says what the model was
     meta = json.loads((policy / "config.json").read_text())
     model = policy_spec(meta["policy"]).config_class.from_dict(meta.get("config", {})).to_dict()
-    recipe = _flatten(run)
-    recipe.update(_flatten({"policy": meta["policy"], **model}, "policy."))
+    recipe = {**flatten_config(run), "policy": meta["policy"], **{f"policy.{k}": v for k, v in model.items()}}
     adapter = policy / "observation_adapter.json"
     if adapter.is_file():
         recipe["policy.text_encoder"] = json.loads(adapter.read_text()).get("text_encoder")
-    return {k: v for k, v in recipe.items()
-            if k not in _PER_RUN and k.removeprefix("policy.") not in ("action_dim", "state_dim")}
+    return {k: v for k, v in recipe.items() if k not in _PER_RUN and k not in RESUMABLE_CHANGES}
 
 
 def _load(path: Path) -> dict:
@@ -135,8 +120,7 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
             raise ValueError(f"{c['policy']} on {c['task']} ({c['source']}) was trained with other settings than on "
                              f"{first_cell['task']} ({first_cell['source']}): " + "; ".join(differ))
 
-    table = category_rows(cells)
-    md = category_markdown(table) + "\n" + task_markdown(cells) + "\n" + milestone_table(pooled_milestones(cells))
+    table, md = grid_tables(cells)
     sources = {str(p): {"eval_seeds": g.get("eval_seeds"), "trials": g.get("trials"),
                         "overrides": g.get("overrides")} for p, g in grids}
     if len({json.dumps([v["eval_seeds"], v["trials"]]) for v in sources.values()}) > 1:

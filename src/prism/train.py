@@ -204,12 +204,13 @@ def layout_mismatch(saved: Mapping[str, Any], current: Mapping[str, Any]) -> lis
     return out
 
 
-def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+def flatten_config(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A run config as dotted keys (``train.augment.brightness``); the model section one level deep."""
     out = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
         if isinstance(v, Mapping) and k != "model":
-            out.update(_flatten(v, key + "."))
+            out.update(flatten_config(v, key + "."))
         elif isinstance(v, Mapping):
             out.update({f"{key}.{kk}": vv for kk, vv in v.items()})
         else:
@@ -219,7 +220,7 @@ def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 
 def config_changes(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
     """Dotted keys whose values differ (ignoring the ones that do not change the result)."""
-    a, b = _flatten(saved), _flatten(current)
+    a, b = flatten_config(saved), flatten_config(current)
     return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b))
             if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES]
 
