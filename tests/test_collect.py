@@ -265,6 +265,26 @@ def test_a_second_collection_on_the_same_file_is_refused(tmp_path):
             fake_collect(out, 2)
 
 
+def test_a_finished_file_is_shared_but_an_unfinished_one_is_not(tmp_path):
+    """Two experiments reusing one data folder may check a finished file at the same moment; a file
+    that still needs episodes is written by one collection only."""
+    import fcntl
+
+    out = fake_collect(tmp_path / "d.hdf5", 2)
+    before = DemoFile(out).content_hash()
+    with open(tmp_path / ".d.hdf5.lock", "a+") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_SH)  # another run is reading the finished file
+        assert fake_collect(out, 2) == out
+        assert DemoFile(out).content_hash() == before
+        with pytest.raises(CollectionError, match="another collection is writing"):
+            fake_collect(out, 3)
+    with open(tmp_path / ".d.hdf5.lock", "a+") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)  # a writer shuts readers out too
+        with pytest.raises(CollectionError, match="another collection is writing"):
+            fake_collect(out, 2)
+    assert len(demo_actions(fake_collect(out, 3))) == 3
+
+
 def _children_of(pid: int) -> set[int]:
     kids: set[int] = set()
     for task in Path(f"/proc/{pid}/task").iterdir():

@@ -231,7 +231,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         help="reuse the demonstrations (and feature caches) in DIR, e.g. another experiment's "
                              "OUT/data, instead of collecting into OUT/data; each task's file must be there "
                              "(the same name, so the same variant and --perturb), its settings are checked, "
-                             "and a partial file is completed in place")
+                             "and a partial file is completed in place; experiments running at once may share a "
+                             "folder whose files are finished")
     common.add_argument("overrides", nargs="*", help="training overrides for every cell, e.g. train.max_steps=300")
     g = sub.add_parser("grid", parents=[common], help="tasks x policies x seeds, category table")
     g.add_argument("--tasks", nargs="+", required=True)

@@ -385,14 +385,16 @@ class _Worker:
 # ----------------------------------------------------------------------------- the collection
 
 @contextlib.contextmanager
-def _exclusive_lock(out: Path):
+def _collection_lock(out: Path, shared: bool = False):
+    """Writers hold the lock exclusively for the whole collection; a run that only finds the file
+    finished takes it shared, so several experiments can reuse one data folder at once."""
     lock_path = out.with_name(f".{out.name}.lock")
     if fcntl is None:  # pragma: no cover
         yield
         return
     with open(lock_path, "a+") as fh:
         try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fh.fileno(), (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
         except BlockingIOError:
             raise CollectionError(f"another collection is writing {out} (lock {lock_path} is held); "
                                   f"wait for it to finish or choose another --out") from None
@@ -469,7 +471,11 @@ class Collection:
             if cfg.task not in tasks:
                 raise CollectionError(f"unknown task {cfg.task!r}; available: {', '.join(tasks)}")
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
-        with _exclusive_lock(cfg.out):
+        if cfg.out.exists():
+            with _collection_lock(cfg.out, shared=True):  # finished: read it, write nothing
+                if set(self._merged_episodes()) == set(range(cfg.episodes)) and not cfg.parts_dir.exists():
+                    return cfg.out
+        with _collection_lock(cfg.out):
             self._remove_stale_temporaries()
             merged = self._merged_episodes()
             parts = self._finished_parts()
