@@ -396,8 +396,8 @@ def _collection_lock(out: Path, shared: bool = False):
         try:
             fcntl.flock(fh.fileno(), (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise CollectionError(f"another collection is writing {out} (lock {lock_path} is held); "
-                                  f"wait for it to finish or choose another --out") from None
+            raise CollectionError(f"another collection is writing or checking {out} (lock {lock_path} is "
+                                  f"held); wait for it to finish or choose another --out") from None
         yield  # the lock file stays (unlinking it would let a waiting run lock a stale inode)
 
 
