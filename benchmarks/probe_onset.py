@@ -95,10 +95,12 @@ def probe(dataset: Path, checkpoint: Path, window: int, dims: list[int], hold: f
         batch = {k: (v[None] if isinstance(v, torch.Tensor) else v) for k, v in item.items()}
         truth = _motion(item["action"][real], dims)
         pred = {}
-        for cond, drop in (("with_previous_action", trained_drop), ("previous_action_hidden", 1.0)):
-            policy.config.prev_action_drop = drop
-            pred[cond] = _motion(policy.predict_action_chunk(batch)[0][real], dims)
-        policy.config.prev_action_drop = trained_drop
+        try:  # the policy reads the switch at every call; hide the token, then restore what it was trained with
+            for cond, drop in (("with_previous_action", trained_drop), ("previous_action_hidden", 1.0)):
+                policy.config.prev_action_drop = drop
+                pred[cond] = _motion(policy.predict_action_chunk(batch)[0][real], dims)
+        finally:
+            policy.config.prev_action_drop = trained_drop
         for n, (h0, onset) in enumerate(transitions(truth, hold, move, min_hold)):
             row = {"demo": d, "transition": n, "memory_class": meta[d].get("memory_class"),
                    "params": meta[d].get("params", {}), "hold_start": h0, "onset": onset}

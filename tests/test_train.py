@@ -139,6 +139,23 @@ def test_repo_configs_load_and_paper_recipe_matches_the_brief():
     assert len(paper.data.cameras) == 2 and paper.data.encoder_id  # frozen encoder, cached features
 
 
+@pytest.mark.parametrize("recipe, base, overrides", [
+    ("lite", "quickstart", ["data.memory_stride=8", "data.text_encoder=minilm"]),
+    ("lite_switches", "lite", ["model.prev_action_drop=1.0", "model.normalize_language=true"]),
+    ("lite_baseline", "lite", ["model.normalize_language=true"]),
+])
+def test_lite_recipe_files_are_the_documented_overrides(recipe, base, overrides):
+    """The README's grids ran as quickstart + overrides; the recipe files must train the same runs."""
+    def resolved(name, extra=()):
+        d = RunConfig.load(ROOT / "configs" / f"{name}.yaml", list(extra)).to_dict()
+        d.pop("name")
+        d["data"].pop("path")  # the pipeline sets each task's file
+        return d
+
+    assert resolved(recipe) == resolved(base, overrides)
+    assert resolved(recipe) != resolved(base)  # the overrides change something
+
+
 def test_memory_budget_and_window_resolution():
     from prism.train import resolve_window
 
