@@ -162,3 +162,34 @@ def test_quickstart_refuses_bad_sizes_before_any_work(tmp_path):
         with pytest.raises(ValueError, match="must be >= 1, got 0"):
             main(["quickstart", flag, "0", "--out", str(tmp_path / "qs")])
     assert not (tmp_path / "qs").exists()
+
+
+def test_experiments_refuse_a_bad_recipe_or_override_before_collecting(tmp_path):
+    """A mistyped recipe, training field or policy fails in seconds, before any demonstration is collected."""
+    from prism.cli import main
+    from prism.run_config import ConfigError
+
+    out = tmp_path / "bad"
+    grid = ["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2", "--out", str(out)]
+    with pytest.raises(FileNotFoundError, match=r"training recipe 'lite_swtiches' not found.*lite_switches"):
+        main([*grid, "--recipe", "lite_swtiches"])
+    with pytest.raises(ConfigError, match=r"train\.max_stepz"):
+        main([*grid, "train.max_stepz=3"])
+    with pytest.raises(ConfigError, match="not a registered policy"):
+        main([*grid, "--policies", "prism", "prsim"])
+    with pytest.raises(ConfigError, match=r"prev_action_drop must be in \[0, 1\], got 2"):
+        main(["experiment", "scaling", "--task", "CookMeat", "--n", "1", "--episodes", "2", "--out", str(out),
+              "--recipe", "lite", "model.prev_action_drop=2"])
+    with pytest.raises(ConfigError, match=r"train\.lrr"):
+        main(["quickstart", "--smoke", "--out", str(out), "train.lrr=1"])
+    assert not out.exists()  # refused before anything is written
+
+
+def test_recipe_names_resolve_to_the_configs_files(tmp_path):
+    from prism.pipeline import configs_dir, recipe_name, recipe_path
+
+    assert recipe_path("lite") == recipe_path("lite.yaml") == configs_dir() / "lite.yaml"
+    assert recipe_name("lite") == "lite.yaml" and recipe_name("quickstart.yaml") == "quickstart.yaml"
+    own = tmp_path / "mine.yaml"
+    own.write_text((configs_dir() / "lite.yaml").read_text())
+    assert recipe_path(own) == own and recipe_name(own) == str(own)  # a file of one's own is recorded by its path

@@ -106,9 +106,10 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
              train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None,
              data_from: Path | None = None) -> dict:
-    from .pipeline import (data_dir_for, evaluate_policy, needs_object_coords, prepare_data, run_config_for,
-                           train_in_parallel)
+    from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
+                           run_config_for, train_in_parallel)
 
+    check_training(policies, recipe, overrides, encoder_id)
     # one dataset per task for every policy; with object coordinates if any policy reads them
     coords = needs_object_coords(policies)
     data_dir = data_dir_for(out, data_from, tasks, variant, object_coords=coords, perturb=perturb)
@@ -145,9 +146,14 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
                 num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
                 encoder_id: str = "patch4", train_processes: int = 2, perturb: float = 0.0,
                 temporal_ensemble: float | None = None, data_from: Path | None = None) -> dict:
-    from .pipeline import (data_dir_for, evaluate_policy, needs_object_coords, prepare_data, run_config_for,
-                           train_in_parallel)
+    from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
+                           run_config_for, train_in_parallel)
 
+    window = check_training([policy], recipe, overrides, encoder_id)[0].data.memory_steps
+    if window is not None and max(memory) > window:
+        raise ValueError(f"memory n={max(memory)} exceeds the training windows (data.memory_steps={window}): "
+                         f"such a budget would never see more than {window} steps; add the override "
+                         f"data.memory_steps={max(memory)} so every cell trains on the same, long enough windows")
     coords = needs_object_coords([policy])
     data_dir = data_dir_for(out, data_from, [task], variant, object_coords=coords, perturb=perturb)
     Path(out).mkdir(parents=True, exist_ok=True)  # only once the inputs are checked
@@ -157,11 +163,6 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
     configs = [run_config_for(policy, dataset, out / "runs", name, recipe=recipe, seed=seed,
                               overrides=[*overrides, f"model.memory_steps={n}"], encoder_id=encoder_id)
                for n, seed, name in runs]
-    window = configs[0].data.memory_steps
-    if window is not None and max(memory) > window:
-        raise ValueError(f"memory n={max(memory)} exceeds the training windows (data.memory_steps={window}): "
-                         f"such a budget would never see more than {window} steps; add the override "
-                         f"data.memory_steps={max(memory)} so every cell trains on the same, long enough windows")
     trained = train_in_parallel(configs, processes=train_processes)
     cells = []
     for (n, seed, name), (policy_dir, seconds_train) in zip(runs, trained):
@@ -218,7 +219,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_argument("--num-envs", type=int, default=2)
     common.add_argument("--train-processes", type=int, default=2,
                         help="runs trained at once, one process and one torch thread each (1: in turn)")
-    common.add_argument("--recipe", default="quickstart.yaml", help="training config (file or name in configs/)")
+    common.add_argument("--recipe", default="quickstart.yaml", help="training config: a YAML file or a name in configs/, e.g. lite, lite_switches (default: quickstart)")
     common.add_argument("--encoder", default="patch4", help="frozen encoder id for the feature cache (the quickstart recipe's)")
     common.add_argument("--perturb", type=float, default=0.0,
                         help="collect the demonstrations with DART-style execution noise of this std "
@@ -254,8 +255,10 @@ def run(args: argparse.Namespace) -> int:
         merge_grids(args.results, args.out, policies=args.policies)
         print(f"wrote {args.out / 'results.json'}")
         return 0
+    from .pipeline import recipe_name
+
     common = dict(episodes=args.episodes, trials=args.trials, eval_seeds=tuple(args.eval_seeds), variant=args.variant,
-                  workers=args.workers, num_envs=args.num_envs, recipe=args.recipe, overrides=args.overrides,
+                  workers=args.workers, num_envs=args.num_envs, recipe=recipe_name(args.recipe), overrides=args.overrides,
                   encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb,
                   temporal_ensemble=args.temporal_ensemble, data_from=args.data_from)
     if args.experiment == "grid":

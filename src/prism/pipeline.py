@@ -72,18 +72,40 @@ def prepare_data(task: str, variant: str, episodes: int, out_dir: Path, *, worke
     return dataset
 
 
+def recipe_path(recipe: str | Path) -> Path:
+    """A training recipe: a YAML file, or a name in configs/ with or without ``.yaml`` ("lite")."""
+    given = Path(recipe)
+    for candidate in (given, configs_dir() / given, configs_dir() / f"{given}.yaml"):
+        if candidate.is_file():
+            return candidate
+    names = sorted(p.stem for p in configs_dir().glob("*.yaml"))
+    raise FileNotFoundError(f"training recipe {str(recipe)!r} not found: give a YAML file or one of configs/"
+                            + (f" ({', '.join(names)})" if names else " (none here: run from a clone of the repository)"))
+
+
+def recipe_name(recipe: str | Path) -> str:
+    """How a run records its recipe: the file name for one in configs/ ("lite" -> "lite.yaml"), else the path."""
+    path = recipe_path(recipe)
+    return path.name if path.resolve().parent == configs_dir() else str(path)
+
+
+def check_training(policies, recipe: str, overrides: list[str] = (), encoder_id: str = "patch4") -> list:
+    """Load the recipe with the overrides for every policy before any data is collected, so that a mistyped
+    recipe, field or policy fails in seconds with the config's own message, not after the collection.
+    Returns the configs (with a placeholder data path)."""
+    return [run_config_for(policy, Path("check.hdf5"), Path("runs"), "check", recipe=recipe, overrides=overrides,
+                           encoder_id=encoder_id) for policy in policies]
+
+
 def run_config_for(policy: str, dataset: Path, runs_dir: Path, run_name: str, *, recipe: str = "quickstart.yaml",
                    overrides: list[str] = (), encoder_id: str = "patch4", seed: int = 0):
     """The RunConfig of one pipeline training run: the recipe file plus the pipeline's overrides."""
     from .run_config import RunConfig
 
-    recipe_path = configs_dir() / recipe if not Path(recipe).exists() else Path(recipe)
-    if not recipe_path.exists():
-        raise FileNotFoundError(f"training recipe {recipe_path} not found (run from a clone of the repository)")
     all_overrides = [f"name={run_name}", f"output_dir={runs_dir}", f"seed={seed}", f"model.policy={policy}",
                      f"data.path={dataset}", f"data.encoder_id={encoder_id}", *overrides]
     # prism-nomem keeps its registered n=1 on the same windows (run_config's memory-budget rule)
-    return RunConfig.load(recipe_path, all_overrides)
+    return RunConfig.load(recipe_path(recipe), all_overrides)
 
 
 _ORPHANED = threading.Event()

@@ -73,10 +73,13 @@ def run_quickstart(cfg: QuickstartConfig) -> dict:
     import remembench
 
     from .evaluation.report import markdown_table, plot_gate_trace
-    from .pipeline import data_dir_for, evaluate_policy, prepare_data, run_config_for, train_in_parallel
+    from .pipeline import check_training, data_dir_for, evaluate_policy, prepare_data, run_config_for, train_in_parallel
 
     if cfg.task not in remembench.available_tasks():
         raise ValueError(f"unknown task {cfg.task!r}; available: {', '.join(remembench.available_tasks())}")
+    steps = [f"train.max_steps={cfg.train_steps}"] if cfg.train_steps is not None else []
+    overrides = [*steps, *cfg.train_overrides]  # the user's overrides come last and win
+    check_training(POLICIES, cfg.recipe, overrides, cfg.encoder_id)
     data_dir = data_dir_for(cfg.out, cfg.data_from, [cfg.task], cfg.variant)
     cfg.out.mkdir(parents=True, exist_ok=True)
     _stage(f"collect {cfg.episodes} expert demonstrations of {cfg.task}-{cfg.variant}, encode their frames "
@@ -88,8 +91,6 @@ def run_quickstart(cfg: QuickstartConfig) -> dict:
     rows, evals, traces = [], {}, {}
     _stage(f"train {' and '.join(POLICIES)} with the same recipe, data and seed"
            + (f", {cfg.train_processes} at a time in parallel processes" if cfg.train_processes > 1 else ""))
-    steps = [f"train.max_steps={cfg.train_steps}"] if cfg.train_steps is not None else []
-    overrides = [*steps, *cfg.train_overrides]  # the user's overrides come last and win
     run_configs = [run_config_for(name, dataset, cfg.out / "runs", name, recipe=cfg.recipe,
                                   overrides=overrides, encoder_id=cfg.encoder_id) for name in POLICIES]
     t1 = time.perf_counter()
