@@ -219,7 +219,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_argument("--num-envs", type=int, default=2)
     common.add_argument("--train-processes", type=int, default=2,
                         help="runs trained at once, one process and one torch thread each (1: in turn)")
-    common.add_argument("--recipe", default="quickstart.yaml", help="training config: a YAML file or a name in configs/, e.g. lite, lite_switches (default: quickstart)")
+    common.add_argument("--recipe", default="quickstart.yaml",
+                        help="training config: a YAML file or a name in configs/, e.g. lite, lite_switches "
+                             "(default: quickstart)")
     common.add_argument("--encoder", default="patch4", help="frozen encoder id for the feature cache (the quickstart recipe's)")
     common.add_argument("--perturb", type=float, default=0.0,
                         help="collect the demonstrations with DART-style execution noise of this std "
@@ -258,7 +260,8 @@ def run(args: argparse.Namespace) -> int:
     from .pipeline import recipe_name
 
     common = dict(episodes=args.episodes, trials=args.trials, eval_seeds=tuple(args.eval_seeds), variant=args.variant,
-                  workers=args.workers, num_envs=args.num_envs, recipe=recipe_name(args.recipe), overrides=args.overrides,
+                  workers=args.workers, num_envs=args.num_envs, recipe=recipe_name(args.recipe),
+                  overrides=args.overrides,
                   encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb,
                   temporal_ensemble=args.temporal_ensemble, data_from=args.data_from)
     if args.experiment == "grid":

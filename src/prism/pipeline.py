@@ -79,8 +79,8 @@ def recipe_path(recipe: str | Path) -> Path:
         if candidate.is_file():
             return candidate
     names = sorted(p.stem for p in configs_dir().glob("*.yaml"))
-    raise FileNotFoundError(f"training recipe {str(recipe)!r} not found: give a YAML file or one of configs/"
-                            + (f" ({', '.join(names)})" if names else " (none here: run from a clone of the repository)"))
+    known = f" ({', '.join(names)})" if names else " (none here: run from a clone of the repository)"
+    raise FileNotFoundError(f"training recipe {str(recipe)!r} not found: give a YAML file or one of configs/{known}")
 
 
 def recipe_name(recipe: str | Path) -> str:
