@@ -156,6 +156,43 @@ def test_lite_recipe_files_are_the_documented_overrides(recipe, base, overrides)
     assert resolved(recipe) != resolved(base)  # the overrides change something
 
 
+def test_a_config_builds_on_its_base_section_by_section(tmp_path):
+    (tmp_path / "root.yaml").write_text(yaml.safe_dump({
+        "name": "root", "model": {"policy": "prism", "d_model": 64, "n_layers": 2},
+        "data": {"path": "a.hdf5", "memory_steps": 8}, "train": {"lr": 1e-3, "augment": {"proprio_noise_std": 0.01}}}))
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "mid.yaml").write_text(yaml.safe_dump({
+        "base": "../root.yaml", "name": "mid", "model": {"n_layers": 4}, "train": {"augment": {"brightness": [0, 0.1]}}}))
+    (tmp_path / "sub" / "top.yaml").write_text(yaml.safe_dump({"base": "mid.yaml", "data": {"memory_steps": 16}}))
+    cfg = RunConfig.load(tmp_path / "sub" / "top.yaml", ["train.lr=2e-3"])
+    assert cfg.name == "mid"  # inherited, not the default "run"
+    assert cfg.model.overrides == {"d_model": 64, "n_layers": 4}  # merged field by field
+    assert (cfg.data.path, cfg.data.memory_steps) == ("a.hdf5", 16)
+    assert cfg.train.lr == 2e-3  # command-line overrides still come last
+    assert cfg.train.augment.proprio_noise_std == 0.01 and cfg.train.augment.brightness == (0, 0.1)
+    # the run saves the resolved config, which loads without its bases
+    saved = tmp_path / "saved.yaml"
+    saved.write_text(cfg.to_yaml())
+    assert "base" not in cfg.to_yaml() and RunConfig.load(saved).to_dict() == cfg.to_dict()
+
+
+def test_bad_base_files_are_named(tmp_path):
+    (tmp_path / "a.yaml").write_text("base: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\n")
+    with pytest.raises(ConfigError, match="lead back to itself"):
+        RunConfig.load(tmp_path / "a.yaml")
+    (tmp_path / "c.yaml").write_text("base: missing.yaml\n")
+    with pytest.raises(FileNotFoundError, match=r"missing\.yaml \(the base of .*c\.yaml\) not found"):
+        RunConfig.load(tmp_path / "c.yaml")
+    (tmp_path / "d.yaml").write_text("base: [a.yaml]\n")
+    with pytest.raises(ConfigError, match="base must be the file name of another config"):
+        RunConfig.load(tmp_path / "d.yaml")
+    (tmp_path / "e.yaml").write_text("base: f.yaml\n")
+    (tmp_path / "f.yaml").write_text("- a list\n")
+    with pytest.raises(ConfigError, match=r"f\.yaml: a run config is a mapping"):
+        RunConfig.load(tmp_path / "e.yaml")
+
+
 def test_memory_budget_and_window_resolution():
     from prism.train import resolve_window
 

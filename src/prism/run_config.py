@@ -13,6 +13,10 @@ A run config is a YAML file (see ``configs/``)::
     train:                      # optimiser, schedule, augmentation, logging, checkpoints
       lr: 5.0e-4
 
+A file may build on another: ``base: quickstart.yaml`` (beside it) starts from that file and lays
+this one's fields over it, section by section (see ``configs/lite.yaml``). A run saves the result,
+resolved, as its ``config.yaml``.
+
 Every section is a dataclass validated in ``__post_init__``; unknown fields are rejected by
 their dotted name before any work starts. Command-line overrides use the same dotted names:
 ``train.lr=1e-3 model.memory_steps=32``. Values are parsed as YAML and then coerced to the
@@ -297,15 +301,47 @@ class RunConfig:
 
     @classmethod
     def load(cls, path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> "RunConfig":
-        """Read a YAML file and apply dotted ``key=value`` overrides."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"config file {path} not found (see configs/ for examples)")
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{path} is not valid YAML: {e}") from e
-        return cls.from_dict(apply_overrides(data, overrides), source=str(path))
+        """Read a YAML file (and the ``base:`` files it builds on) and apply dotted ``key=value`` overrides."""
+        return cls.from_dict(apply_overrides(read_recipe(path), overrides), source=str(path))
+
+
+# ---------------------------------------------------------------------- files -------------
+def read_recipe(path: str | Path, _chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A config file as a plain mapping. ``base: other.yaml`` (relative to this file's folder) starts
+    from that file and lays this one over it: sections are merged field by field, anything else is
+    replaced, so a recipe states only how it differs (``configs/lite.yaml`` builds on the quickstart's)."""
+    path = Path(path)
+    if not path.is_file():
+        via = f" (the base of {_chain[-1]})" if _chain else ""
+        raise FileNotFoundError(f"config file {path}{via} not found (see configs/ for examples)")
+    if path.resolve() in _chain:
+        loop = " -> ".join(str(p) for p in (*_chain, path.resolve()))
+        raise ConfigError(f"{path}: its base: files lead back to itself ({loop}); remove one base: line")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path} is not valid YAML: {e}") from e
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{path}: a run config is a mapping with sections model/data/train, "
+                          f"got {type(data).__name__}")
+    data = dict(data)
+    if "base" not in data:
+        return data
+    base = data.pop("base")
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: base must be the file name of another config (e.g. base: quickstart.yaml), "
+                          f"got {base!r}")
+    return _merged(read_recipe(path.parent / base, (*_chain, path.resolve())), data)
+
+
+def _merged(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _merged(out[key], value)
+        else:
+            out[key] = value
+    return out
 
 
 # ---------------------------------------------------------------------- overrides ---------
@@ -446,5 +482,5 @@ def _plain(value: Any) -> Any:
     return value
 
 
-__all__ = ["RunConfig", "ModelConfig", "DataConfig", "TrainConfig", "AugmentConfig", "apply_overrides",
+__all__ = ["RunConfig", "ModelConfig", "DataConfig", "TrainConfig", "AugmentConfig", "apply_overrides", "read_recipe",
            "LAYOUT_FIELDS", "PRECISIONS"]
