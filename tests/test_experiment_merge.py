@@ -160,3 +160,31 @@ def test_merge_trusts_the_saved_runs_over_the_override_lists(tmp_path):
     long = _cell("prism", "RetrieveFruit", 2) | {"checkpoint": _saved_policy(tmp_path, "long", max_steps=4000)}
     with pytest.raises(ValueError, match="train.max_steps: 2000 vs 4000"):
         merge_grids([a, _grid(tmp_path, "c", [long], overrides=["data.memory_stride=8"])], tmp_path / "m2")
+
+
+def test_merge_compares_the_resolved_recipes_of_grids_whose_runs_are_elsewhere(tmp_path):
+    """--recipe lite and --recipe quickstart with lite's two overrides train the same runs: their grids merge
+    off this machine too; a grid whose resolved recipe differs in one field is refused, naming the field."""
+    from prism.grid_merge import declared_training
+    from prism.pipeline import check_training
+
+    def training(recipe, overrides=()):
+        return declared_training(check_training(["prism"], recipe, list(overrides))[0])
+
+    lite_overrides = ["data.memory_stride=8", "data.text_encoder=minilm"]
+    a = _grid(tmp_path, "a", [_cell("prism", "CookMeat", 8)], recipe="lite.yaml", overrides=[],
+              training=training("lite"))
+    b = _grid(tmp_path, "b", [_cell("prism", "RetrieveOil", 2)], overrides=lite_overrides,
+              training=training("quickstart", lite_overrides))
+    data = merge_grids([a, b], tmp_path / "merged")
+    assert data["recipe"] is None and data["training"] == training("lite")  # the names differ, the recipe not
+    assert data["training"]["data.memory_stride"] == 8 and "data.path" not in data["training"]
+
+    c = _grid(tmp_path, "c", [_cell("prism", "RetrieveOil", 2)], recipe="lite_switches.yaml", overrides=[],
+              training=training("lite_switches"))
+    with pytest.raises(ValueError, match=r"resolved with the overrides\): model.normalize_language: None vs True"):
+        merge_grids([a, c], tmp_path / "merged2")
+    # an older grid without the record is compared on its recipe name and overrides, as before
+    d = _grid(tmp_path, "d", [_cell("prism", "RetrieveOil", 2)], overrides=lite_overrides)
+    with pytest.raises(ValueError, match="trained differently.*recipe: 'lite.yaml'"):
+        merge_grids([a, d], tmp_path / "merged3")

@@ -97,6 +97,10 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
     assert grid["encoder_id"] == "patch4" and grid["recipe"] == "quickstart.yaml"  # what merge compares
     assert demo_file.stat().st_mtime_ns == before
     trained_on = yaml.safe_load((reuse / "runs" / "CookMeat-lite-prism-seed0" / "config.yaml").read_text())
+    # the grid's resolved recipe is what its run was trained with, less what is per run
+    assert grid["training"]["train.max_steps"] == trained_on["train"]["max_steps"]
+    assert grid["training"]["model.d_model"] == trained_on["model"]["d_model"]
+    assert "data.path" not in grid["training"] and "seed" not in grid["training"]
     assert trained_on["data"]["path"] == str(demo_file)
     # a folder without the file (here: another --perturb) is refused before any work starts
     with pytest.raises(FileNotFoundError, match="lacks CookMeat-lite-perturb0.2.hdf5"):

@@ -109,7 +109,9 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
 
-    check_training(policies, recipe, overrides, encoder_id)
+    from .grid_merge import declared_training
+
+    training = declared_training(check_training(policies, recipe, overrides, encoder_id)[0])
     # one dataset per task for every policy; with object coordinates if any policy reads them
     coords = needs_object_coords(policies)
     data_dir = data_dir_for(out, data_from, tasks, variant, object_coords=coords, perturb=perturb)
@@ -134,7 +136,8 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     (out / "table.md").write_text(md)
     data = {"cells": cells, "categories": table, "markdown": md, "tasks": tasks, "policies": policies,
             "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
-            "variant": variant, "recipe": recipe, "overrides": list(overrides), "collect_perturb": perturb,
+            "variant": variant, "recipe": recipe, "overrides": list(overrides), "training": training,
+            "collect_perturb": perturb,
             "encoder_id": encoder_id, "temporal_ensemble": temporal_ensemble, "data_dir": str(data_dir)}
     write_json(out / "results.json", data)
     print(md)

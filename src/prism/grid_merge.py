@@ -4,8 +4,11 @@ Cells may share a table only if their policies were trained and executed the sam
 runs are on this machine that is checked on what was actually run: each run's resolved training
 config (``config.yaml``) and its saved policy (model config and the instruction embedding it was
 trained with), so an encoder picked by ``auto`` or ``PRISM_TEXT_ENCODER`` cannot slip through.
-Where a run is not here (results copied from elsewhere), the grids' recipe and override lists must
-match instead. Evaluation seeds and trial counts may differ: each cell keeps its own trials.
+Where a run is not here (results copied from elsewhere), the grids' own statement of the training
+must match instead: the recipe resolved with its overrides (``training``, which grids record since
+2026-12-19, so ``--recipe lite`` and ``--recipe quickstart data.memory_stride=8 ...`` compare equal),
+or for older grids the recipe name and override list. Evaluation seeds and trial counts may differ:
+each cell keeps its own trials.
 """
 
 from __future__ import annotations
@@ -25,6 +28,30 @@ _DEFAULTS = {"encoder_id": "patch4", "temporal_ensemble": None}
 # run settings that name the run or follow from its task (data.text_encoder is compared as resolved,
 # the saved policy's, not as requested); train.py's RESUMABLE_CHANGES, which do not change a result, too
 _PER_RUN = {"name", "seed", "data.path", "data.text_encoder", "policy.action_dim", "policy.state_dim"}
+
+
+# what a grid's declared training leaves out: how each run is named, seeded and stored, and its policy
+_DECLARED_PER_RUN = {"name", "output_dir", "seed", "data.path", "model.policy"}
+
+
+def declared_training(run_config) -> dict:
+    """A grid's statement of how it trains: its recipe resolved with the overrides, as dotted keys, without
+    what differs per run (name, seed, data file, policy) or changes no result (train.py's RESUMABLE_CHANGES)."""
+    from .train import RESUMABLE_CHANGES, flatten_config
+
+    return {k: v for k, v in flatten_config(run_config.to_dict()).items()
+            if k not in _DECLARED_PER_RUN and k not in RESUMABLE_CHANGES}
+
+
+def _require_same_training(first_path: Path, first: dict, path: Path, grid: dict) -> None:
+    """Grids whose runs are not all here: compare the resolved recipes where both grids recorded them."""
+    if "training" in first and "training" in grid:
+        differ = _differences(first["training"], grid["training"], first["training"].keys() | grid["training"].keys())
+        if differ:
+            raise ValueError(f"{path} was trained differently from {first_path}, so its cells would not be "
+                             "comparable in one table (their recipes, resolved with the overrides): " + "; ".join(differ))
+    else:
+        _require_same(first_path, first, path, grid, TRAINING, "trained")
 
 
 def _setting(grid: dict, key: str):
@@ -109,7 +136,7 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
     recipes = [saved_recipe(c.get("checkpoint")) for c in cells]
     if None in recipes:  # some runs are elsewhere: the grids' own statement of the training must agree
         for path, grid in grids:
-            _require_same(first_path, first, path, grid, TRAINING, "trained")
+            _require_same_training(first_path, first, path, grid)
     firsts: dict[str, tuple[dict, dict]] = {}
     for c, recipe in zip(cells, recipes):
         if recipe is None:
@@ -134,6 +161,8 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
             # the grids' own statement where they agree (None where only the saved runs showed them equal)
             **{k: first.get(k) if all(_setting(g, k) == _setting(first, k) for _, g in grids) else None
                for k in TRAINING},
+            "training": first.get("training") if all(g.get("training") == first.get("training") for _, g in grids)
+            else None,
             "checked_on_saved_runs": None not in recipes, "sources": sources}
     Path(out).mkdir(parents=True, exist_ok=True)
     write_json(Path(out) / "results.json", data)
