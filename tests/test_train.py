@@ -750,3 +750,19 @@ def test_normalize_language_takes_the_training_instructions_statistics(tmp_path)
     assert policy.config.normalize_language
     assert torch.allclose(policy.normalizer.task_mean, torch.tensor(ds.stats["task"]["mean"], dtype=torch.float32))
     assert torch.allclose(policy.normalizer.task_std, torch.tensor(ds.stats["task"]["std"], dtype=torch.float32))
+
+
+def test_a_bad_value_from_an_override_is_reported_as_that_override(tmp_path):
+    """The file is fine, the command line is not: the message names the override, not only the file."""
+    lite = ROOT / "configs" / "lite.yaml"
+    with pytest.raises(ConfigError, match=r"lite\.yaml with the override 'model\.prev_action_drop=2': "
+                                          r"prev_action_drop must be in \[0, 1\]"):
+        RunConfig.load(lite, ["name=fine", "model.prev_action_drop=2", "train.lr=1e-3"])
+    with pytest.raises(ConfigError, match=r"with the override 'train\.lrr=1'.*did you mean 'lr'"):
+        RunConfig.load(lite, ["train.lrr=1"])
+    # a file that is wrong by itself keeps the file's message, whatever the overrides
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"train": {"lr": -1.0}}))
+    with pytest.raises(ConfigError, match=r"^.*bad\.yaml: train\.lr must be > 0") as err:
+        RunConfig.load(bad, ["seed=1"])
+    assert "override" not in str(err.value)

@@ -301,8 +301,28 @@ class RunConfig:
 
     @classmethod
     def load(cls, path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> "RunConfig":
-        """Read a YAML file (and the ``base:`` files it builds on) and apply dotted ``key=value`` overrides."""
-        return cls.from_dict(apply_overrides(read_recipe(path), overrides), source=str(path))
+        """Read a YAML file (and the ``base:`` files it builds on) and apply dotted ``key=value`` overrides.
+        A value that only an override makes wrong is reported as that override's, not the file's."""
+        data = read_recipe(path)
+        merged = apply_overrides(data, overrides)
+        try:
+            return cls.from_dict(merged, source=str(path))
+        except ConfigError as e:
+            culprit = _breaking_override(cls, data, overrides)
+            if culprit is None:
+                raise
+            raise ConfigError(f"{path} with the override {culprit!r}: "
+                              f"{str(e).removeprefix(f'{path}: ')}") from None
+
+
+def _breaking_override(cls, data: dict[str, Any], overrides) -> str | None:
+    """The first override with which the config stops building (None: the file alone is wrong)."""
+    for k in range(len(overrides) + 1):
+        try:
+            cls.from_dict(apply_overrides(data, overrides[:k]))
+        except ConfigError:
+            return overrides[k - 1] if k else None
+    return None
 
 
 # ---------------------------------------------------------------------- files -------------
