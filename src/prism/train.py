@@ -660,7 +660,7 @@ def train(run_config: RunConfig, *, dataset=None, resume: bool = True, overwrite
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", help="run config YAML (see configs/)")
+    parser.add_argument("config", help="run config YAML (see configs/; a file may start from another with base: FILE)")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
                         help="dotted overrides, e.g. train.lr=1e-3 model.memory_steps=32 name=my_run")
     parser.add_argument("--overwrite", action="store_true", help="delete the run folder first and start over")
