@@ -136,6 +136,9 @@ class DataConfig:
     num_workers: int = 0
     cache_dir: str | None = None      # feature-cache folder (default: beside the dataset)
     rebuild_cache: bool = False       # rebuild a stale feature cache instead of failing
+    # demonstrations held out of training for a validation loss (evenly spaced through the file,
+    # the same ones for every seed; see prism.training.validation). 0: train on every demo
+    val_demos: int = 0
 
     def __post_init__(self) -> None:
         _check(isinstance(self.path, str), f"data.path must be a string, got {self.path!r}")
@@ -154,6 +157,9 @@ class DataConfig:
                    f"data.text_encoder must be one of {list(TEXT_ENCODERS)} or null, got {self.text_encoder!r}")
         _check(isinstance(self.num_workers, int) and self.num_workers >= 0,
                f"data.num_workers must be an integer >= 0, got {self.num_workers!r}")
+        _check(isinstance(self.val_demos, int) and not isinstance(self.val_demos, bool) and self.val_demos >= 0,
+               f"data.val_demos must be an integer >= 0 (demonstrations held out for validation), "
+               f"got {self.val_demos!r}")
 
     def dataset_kwargs(self, memory_steps: int, chunk_size: int, text_dim: int) -> dict[str, Any]:
         return dict(encoder_id=self.encoder_id, memory_steps=memory_steps, memory_stride=self.memory_stride,
@@ -215,6 +221,7 @@ class TrainConfig:
     init_from: str | None = None
     log_every: int = 10
     checkpoint_every: int = 500
+    val_every: int | None = None       # validation loss every N steps (with data.val_demos; None: checkpoint_every)
     keep_checkpoints: int = 3
     tensorboard: bool = True
     progress: bool = True
@@ -229,6 +236,7 @@ class TrainConfig:
         _positive_int("train", "grad_accum", self.grad_accum)
         _positive_int("train", "log_every", self.log_every)
         _positive_int("train", "checkpoint_every", self.checkpoint_every)
+        _positive_int("train", "val_every", self.val_every, allow_none=True)
         _positive_int("train", "keep_checkpoints", self.keep_checkpoints)
         _positive_int("train", "threads", self.threads, allow_none=True)
         _check(self.lr > 0, f"train.lr must be > 0, got {self.lr}")

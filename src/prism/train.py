@@ -39,6 +39,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader
 
 from .config import ConfigError
+from .data.features import open_demo_file
 from .run_config import LAYOUT_FIELDS, RunConfig
 from .training import checkpoint as ckpt
 from .training.augment import augment_batch
@@ -47,19 +48,22 @@ from .training.distributed import (DistInfo, all_gather_objects, all_reduce_sum,
 from .training.ema import EMA
 from .training.optim import build_adamw, lr_factor, set_lr
 from .training.sampler import EpochBatches, ResumableBatchSampler
+from .training.validation import held_out_demos, supervised_timesteps, validation_metrics
 
 # Fields that may change between a run and its resumption without changing the result.
 RESUMABLE_CHANGES = ("output_dir", "data.num_workers", "train.log_every", "train.checkpoint_every",
                      "train.keep_checkpoints", "train.tensorboard", "train.progress", "train.device",
-                     "train.threads")
+                     "train.threads", "train.val_every")
 # What the dataset must say about the observation layout (HistoryDataset.policy_overrides()).
 DATA_LAYOUT_KEYS = ("state_dim", "action_dim", "cameras", "tokens_per_camera", "feature_dim", "image_size",
                     "num_objects")
 
 
 # ---------------------------------------------------------------------- data --------------
-def build_dataset(cfg: RunConfig, memory_steps: int, chunk_size: int, text_dim: int):
-    """Call ``data.dataset`` ('module:callable') with the data section's arguments."""
+def build_dataset(cfg: RunConfig, memory_steps: int, chunk_size: int, text_dim: int,
+                  demos: list[str] | None = None):
+    """Call ``data.dataset`` ('module:callable') with the data section's arguments (and ``demos``,
+    the demo keys to read, when a validation split asks for it)."""
     module_name, _, attr = cfg.data.dataset.partition(":")
     try:
         factory = getattr(importlib.import_module(module_name), attr)
@@ -69,7 +73,32 @@ def build_dataset(cfg: RunConfig, memory_steps: int, chunk_size: int, text_dim: 
         raise ConfigError("data.path is empty: set it to the demonstration file (e.g. data.path=data/demos.hdf5)")
     if cfg.data.dataset.startswith("prism.") and not Path(cfg.data.path).exists():
         raise FileNotFoundError(f"data.path {cfg.data.path!r} does not exist")
-    return factory(cfg.data.path, **cfg.data.dataset_kwargs(memory_steps, chunk_size, text_dim))
+    kwargs = cfg.data.dataset_kwargs(memory_steps, chunk_size, text_dim)
+    if demos is None:
+        return factory(cfg.data.path, **kwargs)
+    try:
+        return factory(cfg.data.path, **kwargs, demos=demos)
+    except TypeError as e:
+        if "demos" not in str(e):
+            raise
+        raise ConfigError(f"data.val_demos needs a dataset that reads a subset of demonstrations: "
+                          f"{cfg.data.dataset} does not take demos=[...] ({e}); set data.val_demos=0") from e
+
+
+def validation_split(cfg: RunConfig) -> tuple[list[str], list[str]]:
+    """(training demo keys, held-out demo keys) of ``data.path`` for ``data.val_demos``."""
+    try:
+        with open_demo_file(cfg.data.path) as f:
+            keys = list(f.demo_keys)
+    except (OSError, ValueError, KeyError) as e:
+        raise ConfigError(f"data.val_demos={cfg.data.val_demos} holds demonstrations out of data.path, "
+                          f"but {cfg.data.path!r} cannot be read as a demonstration file ({e})") from e
+    try:
+        held = held_out_demos(keys, cfg.data.val_demos)
+    except ValueError as e:
+        raise ConfigError(f"{cfg.data.path}: {e}") from e
+    chosen = set(held)
+    return [k for k in keys if k not in chosen], held
 
 
 def observation_adapter_settings(dataset) -> dict | None:
@@ -93,6 +122,8 @@ def observation_adapter_settings(dataset) -> dict | None:
 
 
 TRAINING_DATA_FILE = "training_data.json"
+VALIDATION_FILE = "validation.json"   # in a policy folder: its validation loss and the held-out demos
+BEST_POLICY = "policy_best_val"       # the run's policy with the lowest validation loss (data.val_demos)
 
 
 def training_data_info(cfg: RunConfig) -> dict[str, Any]:
@@ -113,15 +144,6 @@ def training_data_info(cfg: RunConfig) -> dict[str, Any]:
 
 def _batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
     return {k: (v.to(device, non_blocking=True) if isinstance(v, Tensor) else v) for k, v in batch.items()}
-
-
-def supervised_timesteps(batch: Mapping[str, Any]) -> int:
-    """Steps of the batch whose chunk is supervised (not start padding)."""
-    pad = batch.get("observation.state_is_pad")
-    if isinstance(pad, Tensor):
-        return int((~pad.bool()).sum())
-    state = batch["observation.state"]
-    return int(state.shape[0] * state.shape[1])
 
 
 # ---------------------------------------------------------------------- policy config -----
@@ -242,7 +264,19 @@ class Trainer:
         from .policies.registry import make_policy
 
         self.memory_steps, self.window, chunk, text_dim = resolve_window(cfg)
-        self.dataset = dataset if dataset is not None else build_dataset(cfg, self.window, chunk, text_dim)
+        self.val_demos: list[str] = []
+        self.val_dataset = None
+        if cfg.data.val_demos and dataset is not None:
+            raise ConfigError("data.val_demos holds demonstrations out of data.path, but this run was given a "
+                              "built dataset; split it yourself or set data.val_demos=0")
+        if cfg.data.val_demos:
+            if not Path(cfg.data.path).is_file():
+                raise FileNotFoundError(f"data.path {cfg.data.path!r} does not exist")
+            train_demos, self.val_demos = validation_split(cfg)
+            self.dataset = build_dataset(cfg, self.window, chunk, text_dim, demos=train_demos)
+            self.val_dataset = build_dataset(cfg, self.window, chunk, text_dim, demos=self.val_demos)
+        else:
+            self.dataset = dataset if dataset is not None else build_dataset(cfg, self.window, chunk, text_dim)
         layout = data_layout(self.dataset, chunk, text_dim)
         layout = coordinate_layout(cfg.model.policy, layout)
         clash = [f"model.{k}={cfg.model.overrides[k]!r} but the dataset gives {v!r}"
@@ -254,6 +288,11 @@ class Trainer:
         self.policy_kwargs = {**layout, "memory_steps": self.memory_steps, "chunk_size": chunk, "text_dim": text_dim}
         self.adapter = observation_adapter_settings(self.dataset)
         self.training_data = training_data_info(cfg)
+        if self.val_demos:
+            self.training_data["validation_demos"] = list(self.val_demos)
+            if len(self.val_dataset) < self.dist.world_size:
+                raise ConfigError(f"the {len(self.val_demos)} held-out demos give {len(self.val_dataset)} windows, "
+                                  f"fewer than the {self.dist.world_size} processes; raise data.val_demos")
         policy_cfg = cfg.model.policy_config(**self.policy_kwargs)
         check_visual_inputs(layout, policy_cfg.vision_encoder)
 
@@ -444,7 +483,12 @@ class Trainer:
             if saved_cfg.is_file():
                 import yaml
 
-                changes = config_changes(yaml.safe_load(saved_cfg.read_text()) or {}, cfg.to_dict())
+                saved = yaml.safe_load(saved_cfg.read_text()) or {}
+                try:  # fields added to the config since that run was started take their defaults
+                    saved = RunConfig.from_dict(saved).to_dict()
+                except (ConfigError, TypeError, ValueError):
+                    pass
+                changes = config_changes(saved, cfg.to_dict())
                 if changes:
                     raise ConfigError(f"{run_dir} was started with another config; resuming would mix two runs. "
                                       f"Changed: {'; '.join(changes)}. Use another name or --overwrite")
@@ -466,6 +510,7 @@ class Trainer:
         window_sums: dict[str, float] = {}
         window_n, window_steps, window_t = 0, 0, time.perf_counter()
         total_timesteps, last_metrics = 0, {}
+        val_every = tc.val_every or tc.checkpoint_every
         try:
             while self.state.step < self.total_steps:
                 it = iter(self._loader(self.state.epoch, self.state.batch_in_epoch))
@@ -484,13 +529,20 @@ class Trainer:
                         bar.update(1)
                         bar.set_postfix(loss=f"{metrics['loss']:.4f}", lr=f"{metrics['lr']:.2e}", refresh=False)
                     step = self.state.step
+                    line: dict[str, float] = {}
                     if step % tc.log_every == 0 or step == self.total_steps:
                         last_metrics, ts = self._reduce_window(window_sums, window_n, window_steps)
                         total_timesteps += ts
                         dt = time.perf_counter() - window_t
                         last_metrics.update(epoch=self.state.epoch, timesteps_per_s=ts / max(dt, 1e-9))
-                        log.write(step, last_metrics)
+                        line.update(last_metrics)
                         window_sums, window_n, window_steps, window_t = {}, 0, 0, time.perf_counter()
+                    if self.val_dataset is not None and (step % val_every == 0 or step == self.total_steps):
+                        val_t = time.perf_counter()
+                        line.update(self._validate_and_keep_best(step, run_dir))
+                        window_t += time.perf_counter() - val_t  # throughput counts training only
+                    if line:
+                        log.write(step, line)
                     saved = step % tc.checkpoint_every == 0 or step == self.total_steps
                     if saved:
                         self.save(ck_dir)
@@ -519,6 +571,11 @@ class Trainer:
                 print(f"[prism train] {cfg.name}: {done} steps ({self.state.step}/{self.total_steps}) in {seconds:.1f} s, "
                       f"final loss {loss:.4f}, {total_timesteps / max(seconds, 1e-9):.0f} supervised timesteps/s "
                       f"-> {policy_dir}", flush=True)
+            if "best_val_loss" in self.state.extra:
+                extra = self.state.extra
+                print(f"[prism train] {cfg.name}: validation loss on {len(self.val_demos)} held-out demos "
+                      f"{extra['last_val']['val_loss']:.4f} at the end, lowest {extra['best_val_loss']:.4f} at step "
+                      f"{extra['best_val_step']} -> {run_dir / BEST_POLICY}", flush=True)
         barrier(self.dist)
         return policy_dir
 
@@ -529,20 +586,61 @@ class Trainer:
         out = {k: v / world for k, v in zip(keys, values[:-1])}
         return out, int(values[-1])
 
+    # ------------------------------------------------------------------ validation ---------
+    @contextlib.contextmanager
+    def deployed_weights(self):
+        """The weights a saved policy holds: the EMA average when EMA is on, else the raw ones."""
+        if self.ema is None:
+            yield self.policy
+            return
+        raw = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+        self.ema.copy_to(self.policy)
+        try:
+            yield self.policy
+        finally:
+            self.policy.load_state_dict(raw)
+
+    def validate(self) -> dict[str, float]:
+        """Mean metrics of the deployed weights on the held-out demos (every rank), as ``val_<name>``."""
+        with self.deployed_weights() as policy:
+            sums, steps = validation_metrics(policy, self.val_dataset, self.sampler.micro_batch, self.device,
+                                             self.autocast, self.dist.rank, self.dist.world_size)
+        keys = sorted(sums)
+        values = all_reduce_sum(self.dist, [sums[k] for k in keys] + [float(steps)], self.device)
+        return {f"val_{k}": v / max(values[-1], 1.0) for k, v in zip(keys, values[:-1])}
+
+    def _validate_and_keep_best(self, step: int, run_dir: Path) -> dict[str, float]:
+        val = self.validate()
+        extra = self.state.extra
+        extra["last_val"] = {"step": step, **val}
+        best = extra.get("best_val_loss")
+        if best is None or val["val_loss"] < best:
+            extra.update(best_val_loss=val["val_loss"], best_val_step=step)
+            if self.dist.is_main:
+                self._save_policy(run_dir / BEST_POLICY, validation={"step": step, **val})
+            barrier(self.dist)
+        return val
+
+    def _validation_record(self, result: Mapping[str, Any]) -> dict[str, Any]:
+        return {**result, "held_out_demos": list(self.val_demos), "dataset": self.cfg.data.path}
+
+    # ------------------------------------------------------------------ the policy folders --
     def _save_final(self, policy_dir: Path) -> None:
+        self._save_policy(policy_dir, validation=self.state.extra.get("last_val"))
+
+    def _save_policy(self, policy_dir: Path, validation: Mapping[str, Any] | None = None) -> None:
+        """The deployed weights as a policy folder ``prism.load_policy`` opens (written aside, then renamed)."""
         tmp = policy_dir.with_name(policy_dir.name + ".tmp")
         if tmp.exists():
             shutil.rmtree(tmp)
-        if self.ema is not None:
-            raw = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
-            self.ema.copy_to(self.policy)
-            self.policy.save_pretrained(tmp)
-            self.policy.load_state_dict(raw)
-        else:
-            self.policy.save_pretrained(tmp)
+        with self.deployed_weights() as policy:
+            policy.save_pretrained(tmp)
         if self.adapter is not None:
             (tmp / "observation_adapter.json").write_text(json.dumps(self.adapter, indent=2, sort_keys=True))
         (tmp / TRAINING_DATA_FILE).write_text(json.dumps(self.training_data, indent=2, sort_keys=True))
+        if validation is not None:
+            (tmp / VALIDATION_FILE).write_text(json.dumps(self._validation_record(validation), indent=2,
+                                                          sort_keys=True))
         if policy_dir.exists():
             shutil.rmtree(policy_dir)
         tmp.rename(policy_dir)
@@ -552,7 +650,9 @@ class Trainer:
                 "parameters": self.policy.num_parameters(), "dataset_windows": len(self.dataset),
                 "steps_per_epoch": self.steps_per_epoch, "total_steps": self.total_steps,
                 "warmup_steps": self.warmup_steps, "window_steps": self.window, "world_size": self.dist.world_size,
-                "device": str(self.device), "torch": torch.__version__, "observation_adapter": self.adapter}
+                "device": str(self.device), "torch": torch.__version__, "observation_adapter": self.adapter,
+                "validation_demos": list(self.val_demos),
+                "validation_windows": len(self.val_dataset) if self.val_dataset is not None else 0}
         (run_dir / "run_info.json").write_text(json.dumps(info, indent=2, sort_keys=True, default=str))
 
 
@@ -626,7 +726,8 @@ class _RunLog:
         self.file.flush()
         if self.writer is not None:
             for k, v in metrics.items():
-                self.writer.add_scalar(f"train/{k}", v, step)
+                tag = f"val/{k[4:]}" if k.startswith("val_") else f"train/{k}"
+                self.writer.add_scalar(tag, v, step)
 
     def close(self) -> None:
         if self.file is not None:

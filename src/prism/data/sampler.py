@@ -111,14 +111,16 @@ class HistoryDataset(Dataset):
     ``<dataset>.features/``) and ``rebuild_cache`` (rebuild a stale cache instead of raising).
     ``text_encoder`` ("hash", "minilm", "auto"; None: the process default, see
     ``prism.encoders.text``) picks the instruction embedding; afterwards the attribute
-    ``text_encoder`` holds its id. ``window(i)`` says where window i ends.
+    ``text_encoder`` holds its id. ``demos`` (demo keys) reads only those demonstrations, in the
+    file's order, statistics included (a training/validation split). ``window(i)`` says where
+    window i ends.
     """
 
     def __init__(self, path: str | Path, *, encoder_id: str | None = None, memory_steps: int,
                  memory_stride: int = 1, chunk_size: int = 32, state_keys: list[str] | None = None,
                  cameras: list[str] | None = None, text_dim: int = 384, in_memory: bool = False,
                  window_stride: int = 1, windows: str = "every-step", cache_dir: str | Path | None = None,
-                 rebuild_cache: bool = False, text_encoder: str | None = None):
+                 rebuild_cache: bool = False, text_encoder: str | None = None, demos: list[str] | None = None):
         self.path = Path(path)
         self.encoder_id = encoder_id
         self.memory_steps = _positive_int("memory_steps", memory_steps)
@@ -137,6 +139,15 @@ class HistoryDataset(Dataset):
             self.demo_keys = list(f.demo_keys)
             if not self.demo_keys:
                 raise ValueError(f"{self.path} holds no demos (data/demo_*)")
+            if demos is not None:
+                unknown = sorted(set(demos) - set(self.demo_keys))
+                if unknown:
+                    raise ValueError(f"{self.path}: demos {unknown[:5]} are not in the file (it holds "
+                                     f"{len(self.demo_keys)} demos, {self.demo_keys[0]} ... {self.demo_keys[-1]})")
+                wanted = set(demos)
+                self.demo_keys = [d for d in self.demo_keys if d in wanted]
+                if not self.demo_keys:
+                    raise ValueError(f"{self.path}: demos=[] selects no demonstration")
             present = dataset_cameras(f.obs_keys)
             self.cameras = list(cameras) if cameras is not None else present
             missing = [c for c in self.cameras if c not in present]

@@ -1,0 +1,155 @@
+"""The held-out validation loss: which demos are held out, the loss, the best policy, resume, errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+import prism
+from _features_helpers import write_demo_file
+from prism.config import ConfigError
+from prism.data.sampler import HistoryDataset
+from prism.run_config import RunConfig
+from prism.train import BEST_POLICY, VALIDATION_FILE, Trainer, train
+from prism.training.validation import held_out_demos, validation_loss
+
+LENGTHS = (14, 11, 9, 12, 10, 13)
+DATA = dict(encoder_id="patch4", memory_steps=4, memory_stride=2, chunk_size=3, text_dim=16)
+
+
+def _config(tmp_path: Path, demos: Path, name: str = "val", **train_fields) -> RunConfig:
+    return RunConfig.from_dict({
+        "name": name, "output_dir": str(tmp_path / "runs"), "seed": 1,
+        "model": {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32,
+                  "memory_steps": 4},
+        "data": {"path": str(demos), "encoder_id": "patch4", "memory_stride": 2, "chunk_size": 3, "text_dim": 16,
+                 "val_demos": 2},
+        "train": {"max_steps": 12, "batch_size": 4, "lr": 3e-3, "warmup_steps": 1, "log_every": 4,
+                  "checkpoint_every": 3, "keep_checkpoints": 10, "val_every": 2, "progress": False,
+                  "tensorboard": False, "device": "cpu", "threads": 1, "augment": {"proprio_noise_std": 0.01},
+                  **train_fields}})
+
+
+@pytest.fixture
+def demos(tmp_path) -> Path:
+    return write_demo_file(tmp_path / "demos.hdf5", lengths=LENGTHS, textured=True)
+
+
+def test_held_out_demos_are_spread_evenly_and_never_all_of_them():
+    keys = [f"demo_{i}" for i in range(10)]
+    assert held_out_demos(keys, 0) == []
+    assert held_out_demos(keys, 1) == ["demo_5"]
+    assert held_out_demos(keys, 2) == ["demo_2", "demo_7"]
+    assert held_out_demos(keys, 5) == ["demo_1", "demo_3", "demo_5", "demo_7", "demo_9"]
+    assert len(set(held_out_demos(keys, 9))) == 9
+    with pytest.raises(ValueError, match="at least one must stay for training"):
+        held_out_demos(keys, 10)
+
+
+def test_a_dataset_reads_only_the_demos_it_is_given(demos):
+    full = HistoryDataset(demos, **DATA)
+    part = HistoryDataset(demos, **DATA, demos=["demo_4", "demo_1"])
+    assert part.demo_keys == ["demo_1", "demo_4"]  # the file's order
+    assert len(part) == LENGTHS[1] + LENGTHS[4] and len(full) == sum(LENGTHS)
+    assert {part.window(i)[0] for i in range(len(part))} == {"demo_1", "demo_4"}
+    # actions encode the demo index: the statistics are the subset's own
+    assert part.stats["action"]["mean"][1] == pytest.approx((LENGTHS[1] * 1 + LENGTHS[4] * 4) / len(part), rel=1e-5)
+    with pytest.raises(ValueError, match=r"demos \['demo_9'\] are not in the file"):
+        HistoryDataset(demos, **DATA, demos=["demo_1", "demo_9"])
+    with pytest.raises(ValueError, match="selects no demonstration"):
+        HistoryDataset(demos, **DATA, demos=[])
+
+
+def test_training_validates_on_held_out_demos_and_keeps_the_best_policy(tmp_path, demos):
+    cfg = _config(tmp_path, demos)
+    policy_dir = train(cfg)
+    run = cfg.run_dir
+    info = json.loads((run / "run_info.json").read_text())
+    assert info["validation_demos"] == ["demo_1", "demo_4"]
+    assert info["dataset_windows"] == sum(LENGTHS) - LENGTHS[1] - LENGTHS[4]  # trained on the other four
+    assert info["validation_windows"] == LENGTHS[1] + LENGTHS[4]
+
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [2, 4, 6, 8, 10, 12]
+    assert all("val_loss" in x for x in lines) and [("loss" in x) for x in lines] == [False, True] * 3
+    val = {x["step"]: x["val_loss"] for x in lines}
+    best_step = min(val, key=val.get)
+
+    record = json.loads((run / BEST_POLICY / VALIDATION_FILE).read_text())
+    assert record["step"] == best_step and record["val_loss"] == pytest.approx(val[best_step])
+    assert record["held_out_demos"] == ["demo_1", "demo_4"]
+    # the recorded loss is the saved weights' loss on exactly those demos
+    held = HistoryDataset(demos, **DATA, demos=["demo_1", "demo_4"])
+    best = prism.load_policy(run / BEST_POLICY)
+    assert validation_loss(best, held, batch_size=5)["loss"] == pytest.approx(val[best_step], rel=1e-5)
+    final = prism.load_policy(policy_dir)
+    assert validation_loss(final, held)["loss"] == pytest.approx(val[12], rel=1e-5)
+    assert json.loads((policy_dir / VALIDATION_FILE).read_text())["step"] == 12
+    assert json.loads((policy_dir / "training_data.json").read_text())["validation_demos"] == ["demo_1", "demo_4"]
+    # normalisation comes from the training demos only (actions encode the demo index)
+    train_part = HistoryDataset(demos, **DATA, demos=["demo_0", "demo_2", "demo_3", "demo_5"])
+    assert torch.allclose(final.normalizer.action_mean,
+                          torch.tensor(train_part.stats["action"]["mean"], dtype=torch.float32))
+
+
+def test_validation_does_not_change_training_and_resumes_exactly(tmp_path, demos):
+    """Validation forks the RNG: the weights equal a run that validates more often; a run resumed
+    from a mid-run checkpoint ends with the same final policy, best policy and log."""
+    cfg = _with(_config(tmp_path, demos, name="whole"), model={"dropout": 0.1, "attn_token_drop": 0.1})
+    reference = load_file(str(train(cfg) / "model.safetensors"))
+    ref_log = [json.loads(x) for x in (cfg.run_dir / "metrics.jsonl").read_text().splitlines()]
+    ref_best = json.loads((cfg.run_dir / BEST_POLICY / VALIDATION_FILE).read_text())
+
+    often = _with(cfg, name="often", train={"val_every": 1})
+    weights = load_file(str(train(often) / "model.safetensors"))
+    assert all(torch.equal(weights[k], reference[k]) for k in reference)
+    assert len((often.run_dir / "metrics.jsonl").read_text().splitlines()) == 12
+
+    # cut a copy back to its step-6 checkpoint, as a kill after step 7 would leave it, and resume
+    resumed = _with(cfg, name="resumed")
+    shutil.copytree(cfg.run_dir, resumed.run_dir)
+    (resumed.run_dir / "config.yaml").write_text(resumed.to_yaml())
+    ck = resumed.run_dir / "checkpoints"
+    for later in ("step_9", "step_12"):
+        shutil.rmtree(ck / later)
+    (ck / "last").write_text("step_6")
+    shutil.rmtree(resumed.run_dir / "policy")
+    if ref_best["step"] > 6:  # written after the checkpoint: the resumed run must write it again
+        shutil.rmtree(resumed.run_dir / BEST_POLICY)
+    train(resumed)
+    final = load_file(str(resumed.run_dir / "policy" / "model.safetensors"))
+    assert all(torch.equal(final[k], reference[k]) for k in reference)
+    lines = [json.loads(x) for x in (resumed.run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [x["step"] for x in ref_log]
+    assert [x["val_loss"] for x in lines] == [x["val_loss"] for x in ref_log]
+    best = json.loads((resumed.run_dir / BEST_POLICY / VALIDATION_FILE).read_text())
+    assert (best["step"], best["val_loss"]) == (ref_best["step"], ref_best["val_loss"])
+
+
+def _with(cfg: RunConfig, name: str | None = None, **sections) -> RunConfig:
+    d = cfg.to_dict()
+    for section, values in sections.items():
+        d[section] = {**d[section], **values}
+    if name is not None:
+        d["name"] = name
+    return RunConfig.from_dict(d)
+
+
+def test_bad_validation_settings_fail_before_training(tmp_path, demos):
+    with pytest.raises(ConfigError, match=r"cannot hold out 6 of 6 .*data.val_demos must be below 6"):
+        Trainer(_with(_config(tmp_path, demos), data={"val_demos": 6}))
+    tiny = Path(__file__).parents[1] / "configs" / "tiny_cpu.yaml"
+    with pytest.raises(ConfigError, match="data.val_demos must be an integer >= 0"):
+        RunConfig.load(tiny, ["data.val_demos=-1"])
+    with pytest.raises(ConfigError, match="train.val_every must be a positive integer"):
+        RunConfig.load(tiny, ["train.val_every=0"])
+    # a custom dataset that cannot read a subset of the demos
+    custom = _with(_config(tmp_path, demos), data={"dataset": "_validation_helpers:AllDemosDataset"})
+    with pytest.raises(ConfigError, match="does not take demos="):
+        Trainer(custom)
+    assert not (tmp_path / "runs").exists()
