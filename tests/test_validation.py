@@ -153,3 +153,40 @@ def test_bad_validation_settings_fail_before_training(tmp_path, demos):
     with pytest.raises(ConfigError, match="does not take demos="):
         Trainer(custom)
     assert not (tmp_path / "runs").exists()
+
+
+def _ddp_validate(rank: int, world: int, port: int, cfg_dict: dict, out_dir: str) -> None:
+    import os
+
+    import torch.distributed as dist
+
+    from prism.training.distributed import DistInfo
+
+    torch.set_num_threads(1)
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), PRISM_TEXT_ENCODER="hash")
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        trainer = Trainer(RunConfig.from_dict(cfg_dict), dist_info=DistInfo(rank, world, 0, False))
+        torch.save(trainer.validate(), os.path.join(out_dir, f"val{rank}.pt"))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_two_gloo_processes_validate_like_one(tmp_path, demos):
+    """Each rank scores every other held-out window; the all-reduced mean is the one-process mean."""
+    import socket
+
+    import torch.multiprocessing as mp
+
+    cfg = _config(tmp_path, demos)
+    HistoryDataset(demos, **DATA)  # build the feature cache once, before two processes need it
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mp.spawn(_ddp_validate, args=(2, port, cfg.to_dict(), str(tmp_path)), nprocs=2, join=True)
+    ranks = [torch.load(tmp_path / f"val{r}.pt", weights_only=True) for r in range(2)]
+    single = Trainer(cfg).validate()
+    assert ranks[0] == ranks[1]
+    assert set(single) == {"val_loss", "val_bc_loss", "val_action_l1"} == set(ranks[0])
+    for k, v in single.items():
+        assert ranks[0][k] == pytest.approx(v, rel=1e-5), k

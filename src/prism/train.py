@@ -8,6 +8,8 @@ AdamW with linear warm-up and cosine decay, gradient clipping, the paper's augme
 CUDA. The run folder ``<output_dir>/<name>/`` holds ``config.yaml`` (the resolved config),
 ``checkpoints/step_<N>/`` + ``checkpoints/last``, ``tensorboard/``, ``metrics.jsonl`` and the
 final ``policy/`` that ``prism.load_policy`` opens (EMA weights when EMA is on).
+``data.val_demos=K`` holds K demonstrations out: a validation loss every ``train.val_every``
+steps, and ``policy_best_val/`` with the lowest one (``prism.training.validation``).
 
 Running the same command again resumes from ``checkpoints/last``: the data order is a
 function of (seed, epoch), and the checkpoint carries the optimiser, the sampler position and
