@@ -102,6 +102,22 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
     assert grid["training"]["model.d_model"] == trained_on["model"]["d_model"]
     assert "data.path" not in grid["training"] and "seed" not in grid["training"]
     assert trained_on["data"]["path"] == str(demo_file)
+    # --checkpoint best-val evaluates each run's lowest-validation-loss policy; it needs held-out demos
+    with pytest.raises(ValueError, match="add the override data.val_demos"):
+        main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2",
+              "--checkpoint", "best-val", "--perturb", "0.1", "--data-from", str(out / "data"),
+              "--out", str(tmp_path / "bad"), *toy])
+    best = tmp_path / "best"
+    assert main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2",
+                 "--trials", "1", "--perturb", "0.1", "--checkpoint", "best-val", "--data-from", str(out / "data"),
+                 "--out", str(best), *toy, "data.val_demos=1", "train.val_every=1"]) == 0
+    grid = json.loads((best / "results.json").read_text())
+    run = best / "runs" / "CookMeat-lite-prism-seed0"
+    cell = grid["cells"][0]
+    assert grid["checkpoint"] == "best-val" and cell["checkpoint"] == str(run / "policy_best_val")
+    val = [json.loads(x)["val_loss"] for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert len(val) == 3 and cell["best_val_step"] == 1 + val.index(min(val))
+    assert (run / "eval-bestval" / "eval.json").exists() and not (run / "eval").exists()
     # a folder without the file (here: another --perturb) is refused before any work starts
     with pytest.raises(FileNotFoundError, match="lacks CookMeat-lite-perturb0.2.hdf5"):
         main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2", "--perturb", "0.2",

@@ -16,6 +16,7 @@ were trained or executed differently.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from pathlib import Path
 
@@ -30,9 +31,34 @@ def _cell_row(policy: str, task: str, policy_dir, result: dict, seed: int, secon
             "checkpoint": str(policy_dir), "seconds_train": seconds_train, "seconds_eval": seconds_eval, **(extra or {})}
 
 
-def _eval_folder(temporal_ensemble: float | None) -> str:
-    """A run's evaluation folder: one per execution setting, so a second setting never overwrites the first."""
-    return "eval" if temporal_ensemble is None else f"eval-te{temporal_ensemble:g}"
+CHECKPOINTS = ("final", "best-val")
+
+
+def _eval_folder(temporal_ensemble: float | None, checkpoint: str = "final") -> str:
+    """A run's evaluation folder: one per execution setting and evaluated policy, so a second
+    setting never overwrites the first."""
+    name = "eval" if checkpoint == "final" else "eval-bestval"
+    return name if temporal_ensemble is None else f"{name}-te{temporal_ensemble:g}"
+
+
+def check_checkpoint_choice(checkpoint: str, run_config) -> None:
+    """``best-val`` evaluates each run's ``policy_best_val/``: the runs must hold demonstrations out."""
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"--checkpoint must be one of {list(CHECKPOINTS)}, got {checkpoint!r}")
+    if checkpoint == "best-val" and not run_config.data.val_demos:
+        raise ValueError("--checkpoint best-val evaluates the policy with the lowest validation loss, but the "
+                         "recipe holds no demonstrations out: add the override data.val_demos=K (e.g. 5)")
+
+
+def _selected_policy(policy_dir: Path, checkpoint: str) -> tuple[Path, dict]:
+    """The policy folder to evaluate and what it is (for best-val: the step and loss it was kept at)."""
+    if checkpoint == "final":
+        return Path(policy_dir), {}
+    from .train import BEST_POLICY, VALIDATION_FILE
+
+    best = Path(policy_dir).parent / BEST_POLICY
+    record = json.loads((best / VALIDATION_FILE).read_text())
+    return best, {"best_val_step": record["step"], "best_val_loss": record["val_loss"]}
 
 
 def category_rows(cells: list[dict]) -> dict[str, dict[str, dict]]:
@@ -105,13 +131,15 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
              train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None,
-             data_from: Path | None = None) -> dict:
+             data_from: Path | None = None, checkpoint: str = "final") -> dict:
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
 
     from .grid_merge import declared_training
 
-    training = declared_training(check_training(policies, recipe, overrides, encoder_id)[0])
+    checked = check_training(policies, recipe, overrides, encoder_id)[0]
+    check_checkpoint_choice(checkpoint, checked)
+    training = declared_training(checked)
     # one dataset per task for every policy; with object coordinates if any policy reads them
     coords = needs_object_coords(policies)
     data_dir = data_dir_for(out, data_from, tasks, variant, object_coords=coords, perturb=perturb)
@@ -124,12 +152,13 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
         trained = train_in_parallel([run_config_for(policy, dataset, out / "runs", name, recipe=recipe,
                                                     overrides=list(overrides), encoder_id=encoder_id, seed=seed)
                                      for policy, seed, name in runs], processes=train_processes)
-        for (policy, seed, name), (policy_dir, seconds_train) in zip(runs, trained):
+        for (policy, seed, name), (final_dir, seconds_train) in zip(runs, trained):
+            policy_dir, selected = _selected_policy(final_dir, checkpoint)
             result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
-                                                   out / "runs" / name / _eval_folder(temporal_ensemble),
+                                                   out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint),
                                                    trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=1,
                                                    temporal_ensemble=temporal_ensemble)
-            cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval))
+            cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval, selected))
             print(f"{name}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
             write_json(out / "results.json", {"cells": cells})
     table, md = grid_tables(cells)
@@ -138,7 +167,8 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
             "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "variant": variant, "recipe": recipe, "overrides": list(overrides), "training": training,
             "collect_perturb": perturb,
-            "encoder_id": encoder_id, "temporal_ensemble": temporal_ensemble, "data_dir": str(data_dir)}
+            "encoder_id": encoder_id, "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint,
+            "data_dir": str(data_dir)}
     write_json(out / "results.json", data)
     print(md)
     return data
@@ -148,11 +178,14 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
                 episodes: int, trials: int, eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2,
                 num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
                 encoder_id: str = "patch4", train_processes: int = 2, perturb: float = 0.0,
-                temporal_ensemble: float | None = None, data_from: Path | None = None) -> dict:
+                temporal_ensemble: float | None = None, data_from: Path | None = None,
+                checkpoint: str = "final") -> dict:
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
 
-    window = check_training([policy], recipe, overrides, encoder_id)[0].data.memory_steps
+    checked = check_training([policy], recipe, overrides, encoder_id)[0]
+    check_checkpoint_choice(checkpoint, checked)
+    window = checked.data.memory_steps
     if window is not None and max(memory) > window:
         raise ValueError(f"memory n={max(memory)} exceeds the training windows (data.memory_steps={window}): "
                          f"such a budget would never see more than {window} steps; add the override "
@@ -168,18 +201,20 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
                for n, seed, name in runs]
     trained = train_in_parallel(configs, processes=train_processes)
     cells = []
-    for (n, seed, name), (policy_dir, seconds_train) in zip(runs, trained):
+    for (n, seed, name), (final_dir, seconds_train) in zip(runs, trained):
+        policy_dir, selected = _selected_policy(final_dir, checkpoint)
         result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
-                                               out / "runs" / name / _eval_folder(temporal_ensemble),
+                                               out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint),
                                                trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=0,
                                                temporal_ensemble=temporal_ensemble)
-        cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval, {"n": n}))
+        cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval,
+                               {"n": n, **selected}))
         print(f"n={n} seed={seed}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
         write_json(out / "results.json", {"cells": cells})
     data = {"task": task, "variant": variant, "policy": policy, "cells": cells, "memory_steps": memory,
             "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "collect_perturb": perturb, "encoder_id": encoder_id, "temporal_ensemble": temporal_ensemble,
-            "data_dir": str(data_dir)}
+            "checkpoint": checkpoint, "data_dir": str(data_dir)}
     write_json(out / "results.json", data)
     plot_scaling(cells, out / "scaling.png", f"{policy} on {task}-{variant}")
     return data
@@ -232,6 +267,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_argument("--temporal-ensemble", type=float, metavar="M",
                         help="evaluate with ACT-style temporal ensembling of overlapping chunks (prism eval "
                              "--temporal-ensemble); default off")
+    common.add_argument("--checkpoint", choices=CHECKPOINTS, default="final",
+                        help="which policy of each run to evaluate: the last step's (final, default) or the one "
+                             "with the lowest validation loss (best-val; needs data.val_demos=K among the overrides)")
     common.add_argument("--out", type=Path, required=True)
     common.add_argument("--data-from", type=Path, metavar="DIR",
                         help="reuse the demonstrations (and feature caches) in DIR, e.g. another experiment's "
@@ -266,7 +304,7 @@ def run(args: argparse.Namespace) -> int:
                   workers=args.workers, num_envs=args.num_envs, recipe=recipe_name(args.recipe),
                   overrides=args.overrides,
                   encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb,
-                  temporal_ensemble=args.temporal_ensemble, data_from=args.data_from)
+                  temporal_ensemble=args.temporal_ensemble, data_from=args.data_from, checkpoint=args.checkpoint)
     if args.experiment == "grid":
         run_grid(args.tasks, args.policies, args.seeds, args.out, **common)
     else:
