@@ -190,3 +190,33 @@ def test_two_gloo_processes_validate_like_one(tmp_path, demos):
     assert set(single) == {"val_loss", "val_bc_loss", "val_action_l1"} == set(ranks[0])
     for k, v in single.items():
         assert ranks[0][k] == pytest.approx(v, rel=1e-5), k
+
+
+def test_validation_loss_study_scores_every_kept_checkpoint_on_another_file(tmp_path, demos):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "validation_loss_study", Path(__file__).parents[1] / "benchmarks" / "validation_loss_study.py")
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+
+    cfg = _with(_config(tmp_path, demos), data={"val_demos": 0}, train={"max_steps": 6})
+    policy_dir = train(cfg)
+    other = tmp_path / "held_out"
+    other.mkdir()
+    write_demo_file(other / demos.name, lengths=(9, 12), textured=True, seed=5)
+    row = study.score_run(cfg.run_dir, other, batch_size=4)
+    assert [p["step"] for p in row["checkpoints"]] == [3, 6] and row["held_out_demos"] == 2
+    held = HistoryDataset(other / demos.name, **DATA)
+    expected = validation_loss(prism.load_policy(policy_dir), held)["loss"]
+    assert row["checkpoints"][-1]["held_out_loss"] == pytest.approx(expected, abs=1e-5)
+    assert row["checkpoints"][-1]["training_loss_logged"] is not None
+    with pytest.raises(FileNotFoundError, match="no held-out demonstrations"):
+        study.score_run(cfg.run_dir, tmp_path / "nowhere", batch_size=4)
+    rows = [{"task": "T", "steps": s, "seed": 0, "success": ok,
+             "checkpoints": [{"held_out_loss": v, "training_loss_logged": t}]}
+            for s, ok, v, t in ((1000, 0.2, 0.30, 0.20), (2000, 0.6, 0.25, 0.10), (4000, 0.4, 0.27, 0.05))]
+    picked = study.picks(rows)["T"]
+    assert picked["lowest_held_out_loss_picks"]["steps"] == 2000
+    assert picked["lowest_training_loss_picks"]["steps"] == 4000
+    assert [r["steps"] for r in picked["runs"]] == [2000, 4000, 1000] and picked["mean_success"] == 0.4
