@@ -114,7 +114,9 @@ class ModelConfig:
 class DataConfig:
     """How training windows are read. ``dataset`` is ``module:callable`` called as
     ``callable(path, encoder_id=..., memory_steps=..., ...)``; the default is prism's HDF5
-    history sampler. ``memory_steps`` / ``chunk_size`` / ``text_dim`` None: follow the model."""
+    history sampler. ``memory_steps`` / ``chunk_size`` / ``text_dim`` None: follow the model.
+    With ``val_demos`` > 0 it is called twice instead, with ``demos=[demo keys]`` (the training and
+    the held-out demos of the HDF5 file at ``path``)."""
 
     path: str = ""
     dataset: str = DEFAULT_DATASET

@@ -623,9 +623,6 @@ class Trainer:
             barrier(self.dist)
         return val
 
-    def _validation_record(self, result: Mapping[str, Any]) -> dict[str, Any]:
-        return {**result, "held_out_demos": list(self.val_demos), "dataset": self.cfg.data.path}
-
     # ------------------------------------------------------------------ the policy folders --
     def _save_final(self, policy_dir: Path) -> None:
         self._save_policy(policy_dir, validation=self.state.extra.get("last_val"))
@@ -641,8 +638,8 @@ class Trainer:
             (tmp / "observation_adapter.json").write_text(json.dumps(self.adapter, indent=2, sort_keys=True))
         (tmp / TRAINING_DATA_FILE).write_text(json.dumps(self.training_data, indent=2, sort_keys=True))
         if validation is not None:
-            (tmp / VALIDATION_FILE).write_text(json.dumps(self._validation_record(validation), indent=2,
-                                                          sort_keys=True))
+            record = {**validation, "held_out_demos": list(self.val_demos), "dataset": self.cfg.data.path}
+            (tmp / VALIDATION_FILE).write_text(json.dumps(record, indent=2, sort_keys=True))
         if policy_dir.exists():
             shutil.rmtree(policy_dir)
         tmp.rename(policy_dir)
