@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
+from safetensors.torch import load_file
 
 from prism.experiment import category_markdown, category_rows, task_markdown
 
@@ -118,6 +121,20 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
     val = [json.loads(x)["val_loss"] for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert len(val) == 3 and cell["best_val_step"] == 1 + val.index(min(val))
     assert (run / "eval-bestval" / "eval.json").exists() and not (run / "eval").exists()
+    # --parallel-tasks: every task's runs in one pool of training processes, the same cells as task by task
+    both = tmp_path / "both"
+    shutil.copytree(out / "data", both / "data")  # CookMeat's demonstrations are there; RetrieveFruit's are not
+    assert main(["experiment", "grid", "--tasks", "CookMeat", "RetrieveFruit", "--policies", "prism",
+                 "--episodes", "2", "--trials", "1", "--perturb", "0.1", "--parallel-tasks",
+                 "--out", str(both), *toy]) == 0
+    grid = json.loads((both / "results.json").read_text())
+    assert [(c["task"], c["trials"]) for c in grid["cells"]] == [("CookMeat", 1), ("RetrieveFruit", 1)]
+    for task in ("CookMeat", "RetrieveFruit"):
+        trained = yaml.safe_load((both / "runs" / f"{task}-lite-prism-seed0" / "config.yaml").read_text())
+        assert trained["data"]["path"] == str(both / "data" / f"{task}-lite-perturb0.1.hdf5")
+    a = load_file(str(reuse / "runs" / "CookMeat-lite-prism-seed0" / "policy" / "model.safetensors"))
+    b = load_file(str(both / "runs" / "CookMeat-lite-prism-seed0" / "policy" / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)  # trained in a child process, the same weights
     # a folder without the file (here: another --perturb) is refused before any work starts
     with pytest.raises(FileNotFoundError, match="lacks CookMeat-lite-perturb0.2.hdf5"):
         main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2", "--perturb", "0.2",

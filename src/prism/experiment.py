@@ -131,7 +131,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
              train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None,
-             data_from: Path | None = None, checkpoint: str = "final") -> dict:
+             data_from: Path | None = None, checkpoint: str = "final", parallel_tasks: bool = False) -> dict:
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
 
@@ -144,15 +144,35 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     coords = needs_object_coords(policies)
     data_dir = data_dir_for(out, data_from, tasks, variant, object_coords=coords, perturb=perturb)
     Path(out).mkdir(parents=True, exist_ok=True)  # only once the inputs are checked
+
+    def runs_of(task: str) -> list[tuple[str, str, int, str]]:
+        return [(task, policy, seed, f"{task}-{variant}-{policy}-seed{seed}") for policy in policies for seed in seeds]
+
+    def train_runs(runs: list, datasets: dict[str, Path]) -> list[tuple[Path, float]]:
+        return train_in_parallel([run_config_for(policy, datasets[task], out / "runs", name, recipe=recipe,
+                                                 overrides=list(overrides), encoder_id=encoder_id, seed=seed)
+                                  for task, policy, seed, name in runs], processes=train_processes)
+
+    def collect(task: str) -> Path:
+        return prepare_data(task, variant, episodes, data_dir, workers=workers, encoder_id=encoder_id,
+                            object_coords=coords, perturb=perturb)
+
+    def trained_batches():
+        """(runs, their trained (policy_dir, seconds)): task by task, each task's results coming in as
+        it finishes; or with parallel_tasks every task's runs in one batch after all the collection,
+        so train_processes fill up even with one policy and one seed per task."""
+        if parallel_tasks:
+            datasets = {task: collect(task) for task in tasks}
+            every = [run for task in tasks for run in runs_of(task)]
+            yield every, train_runs(every, datasets)
+            return
+        for task in tasks:
+            runs = runs_of(task)
+            yield runs, train_runs(runs, {task: collect(task)})
+
     cells = []
-    for task in tasks:
-        dataset = prepare_data(task, variant, episodes, data_dir, workers=workers, encoder_id=encoder_id,
-                               object_coords=coords, perturb=perturb)
-        runs = [(policy, seed, f"{task}-{variant}-{policy}-seed{seed}") for policy in policies for seed in seeds]
-        trained = train_in_parallel([run_config_for(policy, dataset, out / "runs", name, recipe=recipe,
-                                                    overrides=list(overrides), encoder_id=encoder_id, seed=seed)
-                                     for policy, seed, name in runs], processes=train_processes)
-        for (policy, seed, name), (final_dir, seconds_train) in zip(runs, trained):
+    for runs, trained in trained_batches():
+        for (task, policy, seed, name), (final_dir, seconds_train) in zip(runs, trained):
             policy_dir, selected = _selected_policy(final_dir, checkpoint)
             result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
                                                    out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint),
@@ -281,6 +301,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = sub.add_parser("grid", parents=[common], help="tasks x policies x seeds, category table")
     g.add_argument("--tasks", nargs="+", required=True)
     g.add_argument("--policies", nargs="+", default=["prism", "prism-nomem"])
+    g.add_argument("--parallel-tasks", action="store_true",
+                   help="collect every task's demonstrations first, then train the runs of all tasks "
+                        "--train-processes at a time (uses every process even with one policy and seed; "
+                        "default: task by task, each task's results as soon as it is done)")
     s = sub.add_parser("scaling", parents=[common], help="success vs memory n for one task")
     s.add_argument("--task", required=True)
     s.add_argument("--policy", default="prism")
@@ -306,7 +330,7 @@ def run(args: argparse.Namespace) -> int:
                   encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb,
                   temporal_ensemble=args.temporal_ensemble, data_from=args.data_from, checkpoint=args.checkpoint)
     if args.experiment == "grid":
-        run_grid(args.tasks, args.policies, args.seeds, args.out, **common)
+        run_grid(args.tasks, args.policies, args.seeds, args.out, parallel_tasks=args.parallel_tasks, **common)
     else:
         run_scaling(args.task, args.n, args.out, policy=args.policy, seeds=args.seeds, **common)
     print(f"wrote {args.out / 'results.json'}")
