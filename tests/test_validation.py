@@ -35,6 +35,15 @@ def _config(tmp_path: Path, demos: Path, name: str = "val", **train_fields) -> R
                   **train_fields}})
 
 
+def _with(cfg: RunConfig, name: str | None = None, **sections) -> RunConfig:
+    d = cfg.to_dict()
+    for section, values in sections.items():
+        d[section] = {**d[section], **values}
+    if name is not None:
+        d["name"] = name
+    return RunConfig.from_dict(d)
+
+
 @pytest.fixture
 def demos(tmp_path) -> Path:
     return write_demo_file(tmp_path / "demos.hdf5", lengths=LENGTHS, textured=True)
@@ -129,15 +138,6 @@ def test_validation_does_not_change_training_and_resumes_exactly(tmp_path, demos
     assert [x["val_loss"] for x in lines] == [x["val_loss"] for x in ref_log]
     best = json.loads((resumed.run_dir / BEST_POLICY / VALIDATION_FILE).read_text())
     assert (best["step"], best["val_loss"]) == (ref_best["step"], ref_best["val_loss"])
-
-
-def _with(cfg: RunConfig, name: str | None = None, **sections) -> RunConfig:
-    d = cfg.to_dict()
-    for section, values in sections.items():
-        d[section] = {**d[section], **values}
-    if name is not None:
-        d["name"] = name
-    return RunConfig.from_dict(d)
 
 
 def test_bad_validation_settings_fail_before_training(tmp_path, demos):
