@@ -113,6 +113,7 @@ def plot(rows: list[dict], path: Path) -> None:
                         xytext=(4, 4), fontsize=7)
         ax.set(title=task, xlabel="held-out loss (final policy)", ylabel="closed-loop success")
         ax.set_ylim(-0.05, 1.0)
+        ax.margins(x=0.3)  # room for the labels
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
@@ -127,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, required=True)
     parser.add_argument("--plot", type=Path)
+    parser.add_argument("--note", action="append", default=[], help="a line for the JSON's notes (repeatable)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     start = time.time()
@@ -137,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     out = {"what": "held-out behaviour-cloning loss of trained policies against their closed-loop success",
            "date": time.strftime("%Y-%m-%d"), "machine": f"{platform.processor() or platform.machine()}, "
            f"{args.threads} torch thread(s)", "seconds": round(time.time() - start, 1), "runs": rows,
-           "per_task": picks(rows)}
+           "per_task": picks(rows), "notes": args.note}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=1))
     print(json.dumps(out["per_task"], indent=1))
