@@ -213,6 +213,18 @@ def test_validation_loss_study_scores_every_kept_checkpoint_on_another_file(tmp_
     assert row["checkpoints"][-1]["training_loss_logged"] is not None
     with pytest.raises(FileNotFoundError, match="no held-out demonstrations"):
         study.score_run(cfg.run_dir, tmp_path / "nowhere", batch_size=4)
+    # the decision-step error is the L1 loss restricted to the flagged steps: all flagged, it is the whole loss
+    import numpy as np
+
+    policy = prism.load_policy(policy_dir)
+    whole = validation_loss(policy, held)["bc_loss"]
+    every = study.decision_error(policy, held, {d: np.ones(n, bool) for d, n in (("demo_0", 9), ("demo_1", 12))})
+    assert every["decision_l1"] == pytest.approx(whole, rel=1e-5) and np.isnan(every["other_l1"])
+    assert every["decision_entries"] == sum(int((~held[i]["action_is_pad"]).sum()) for i in range(len(held)))
+    # one flagged step (demo_0, t=4) is memory step 4 of the windows ending at t = 4, 6, 8 (stride 2),
+    # each with its 3 chunk entries inside the demo
+    one = study.decision_error(policy, held, {"demo_0": np.arange(9) == 4, "demo_1": np.zeros(12, bool)})
+    assert one["decision_entries"] == 9 and np.isfinite(one["other_l1"])
     rows = [{"task": "T", "steps": s, "seed": 0, "success": ok,
              "checkpoints": [{"held_out_loss": v, "training_loss_logged": t}]}
             for s, ok, v, t in ((1000, 0.2, 0.30, 0.20), (2000, 0.6, 0.25, 0.10), (4000, 0.4, 0.27, 0.05))]
