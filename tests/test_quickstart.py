@@ -121,6 +121,22 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
     val = [json.loads(x)["val_loss"] for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert len(val) == 3 and cell["best_val_step"] == 1 + val.index(min(val))
     assert (run / "eval-bestval" / "eval.json").exists() and not (run / "eval").exists()
+    # --select-on: every run is also evaluated on the validation seeds; the chosen seed is reported on the test seeds
+    with pytest.raises(ValueError, match="tunes on the test set"):
+        main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2", "--seeds", "0",
+              "1", "--eval-seeds", "0", "--select-on", "0", "--perturb", "0.1", "--data-from", str(out / "data"),
+              "--out", str(tmp_path / "bad"), *toy])
+    chosen = tmp_path / "chosen"
+    assert main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2", "--trials",
+                 "1", "--seeds", "0", "1", "--eval-seeds", "0", "--select-on", "5", "--perturb", "0.1",
+                 "--data-from", str(out / "data"), "--out", str(chosen), *toy]) == 0
+    grid = json.loads((chosen / "results.json").read_text())
+    assert grid["select_on"] == [5] and [c["validation"]["seeds"] for c in grid["cells"]] == [[5], [5]]
+    row = grid["selection"][0]
+    assert row["chosen_seed"] in (0, 1) and row["seeds"] == 2
+    assert row["test_success"] == grid["cells"][row["chosen_seed"]]["success"]
+    assert (chosen / "runs" / "CookMeat-lite-prism-seed1" / "eval-select" / "eval.json").exists()
+    assert "chosen on validation seeds 5, reported on test seeds 0" in (chosen / "table.md").read_text()
     # --parallel-tasks: every task's runs in one pool of training processes, the same cells as task by task
     both = tmp_path / "both"
     shutil.copytree(out / "data", both / "data")  # CookMeat's demonstrations are there; RetrieveFruit's are not

@@ -34,11 +34,12 @@ def _cell_row(policy: str, task: str, policy_dir, result: dict, seed: int, secon
 CHECKPOINTS = ("final", "best-val")
 
 
-def _eval_folder(temporal_ensemble: float | None, checkpoint: str = "final") -> str:
-    """A run's evaluation folder: one per execution setting and evaluated policy, so a second
-    setting never overwrites the first."""
+def _eval_folder(temporal_ensemble: float | None, checkpoint: str = "final", validation: bool = False) -> str:
+    """A run's evaluation folder: one per execution setting, evaluated policy and seed set (test or
+    validation), so a second setting never overwrites the first."""
     name = "eval" if checkpoint == "final" else "eval-bestval"
-    return name if temporal_ensemble is None else f"{name}-te{temporal_ensemble:g}"
+    name = name if temporal_ensemble is None else f"{name}-te{temporal_ensemble:g}"
+    return f"{name}-select" if validation else name
 
 
 def check_checkpoint_choice(checkpoint: str, run_config) -> None:
@@ -131,14 +132,18 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
              train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None,
-             data_from: Path | None = None, checkpoint: str = "final", parallel_tasks: bool = False) -> dict:
+             data_from: Path | None = None, checkpoint: str = "final", parallel_tasks: bool = False,
+             select_on: tuple[int, ...] = ()) -> dict:
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
 
     from .grid_merge import declared_training
 
+    from .seed_selection import check_selection, select_training_seeds, selection_markdown
+
     checked = check_training(policies, recipe, overrides, encoder_id)[0]
     check_checkpoint_choice(checkpoint, checked)
+    check_selection(select_on, eval_seeds, seeds)
     training = declared_training(checked)
     # one dataset per task for every policy; with object coordinates if any policy reads them
     coords = needs_object_coords(policies)
@@ -178,17 +183,30 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
                                                    out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint),
                                                    trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=1,
                                                    temporal_ensemble=temporal_ensemble)
+            if select_on:  # the same trials on the validation seeds, for choosing among training seeds
+                val, _ = evaluate_policy(policy, task, variant, policy_dir,
+                                         out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint, True),
+                                         trials=trials, eval_seeds=tuple(select_on), num_envs=num_envs, videos=0,
+                                         temporal_ensemble=temporal_ensemble)
+                selected["validation"] = {"seeds": list(select_on), "success": val["success"],
+                                          "successes": val["successes"], "trials": val["trials"],
+                                          "reached_decision": val.get("reached_decision")}
             cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval, selected))
-            print(f"{name}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
+            print(f"{name}: success {result['success']:.2f} ({result['successes']}/{result['trials']})"
+                  + (f", validation {selected['validation']['success']:.2f}" if select_on else ""))
             write_json(out / "results.json", {"cells": cells})
     table, md = grid_tables(cells)
+    selection = select_training_seeds(cells) if select_on else []
+    if selection:
+        md += "\nTraining seed chosen on validation seeds " + ", ".join(map(str, select_on)) + \
+              ", reported on test seeds " + ", ".join(map(str, eval_seeds)) + ":\n\n" + selection_markdown(selection)
     (out / "table.md").write_text(md)
     data = {"cells": cells, "categories": table, "markdown": md, "tasks": tasks, "policies": policies,
             "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "variant": variant, "recipe": recipe, "overrides": list(overrides), "training": training,
             "collect_perturb": perturb,
             "encoder_id": encoder_id, "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint,
-            "data_dir": str(data_dir)}
+            "select_on": list(select_on), "selection": selection, "data_dir": str(data_dir)}
     write_json(out / "results.json", data)
     print(md)
     return data
@@ -301,6 +319,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = sub.add_parser("grid", parents=[common], help="tasks x policies x seeds, category table")
     g.add_argument("--tasks", nargs="+", required=True)
     g.add_argument("--policies", nargs="+", default=["prism", "prism-nomem"])
+    g.add_argument("--select-on", type=int, nargs="+", default=[], metavar="SEED",
+                   help="validation evaluation seeds: evaluate every run on them too, choose per task and policy "
+                        "the training seed that did best there, and report its success on --eval-seeds (which "
+                        "must not overlap) beside the mean over seeds (needs two or more --seeds)")
     g.add_argument("--parallel-tasks", action="store_true",
                    help="collect every task's demonstrations first, then train the runs of all tasks "
                         "--train-processes at a time (uses every process even with one policy and seed; "
@@ -330,7 +352,8 @@ def run(args: argparse.Namespace) -> int:
                   encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb,
                   temporal_ensemble=args.temporal_ensemble, data_from=args.data_from, checkpoint=args.checkpoint)
     if args.experiment == "grid":
-        run_grid(args.tasks, args.policies, args.seeds, args.out, parallel_tasks=args.parallel_tasks, **common)
+        run_grid(args.tasks, args.policies, args.seeds, args.out, parallel_tasks=args.parallel_tasks,
+                 select_on=tuple(args.select_on), **common)
     else:
         run_scaling(args.task, args.n, args.out, policy=args.policy, seeds=args.seeds, **common)
     print(f"wrote {args.out / 'results.json'}")

@@ -18,13 +18,15 @@ from pathlib import Path
 
 from .evaluation.report import write_json
 from .experiment import grid_tables
+from .seed_selection import select_training_seeds, selection_markdown
 
 # grid settings every merged grid must share: the data and how the policies act
-MUST_MATCH = ("variant", "episodes", "collect_perturb", "encoder_id", "temporal_ensemble", "checkpoint")
+MUST_MATCH = ("variant", "episodes", "collect_perturb", "encoder_id", "temporal_ensemble", "checkpoint",
+              "select_on")
 # how the policies were trained, as the grid states it (checked when a run is not on this machine)
 TRAINING = ("recipe", "overrides")
 # settings that older grids did not record yet, and what they always were then
-_DEFAULTS = {"encoder_id": "patch4", "temporal_ensemble": None, "checkpoint": "final"}
+_DEFAULTS = {"encoder_id": "patch4", "temporal_ensemble": None, "checkpoint": "final", "select_on": []}
 # run settings that name the run or follow from its task (data.text_encoder is compared as resolved,
 # the saved policy's, not as requested); train.py's RESUMABLE_CHANGES, which do not change a result, too
 _PER_RUN = {"name", "seed", "data.path", "data.text_encoder", "policy.action_dim", "policy.state_dim"}
@@ -148,6 +150,9 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
                              f"{first_cell['task']} ({first_cell['source']}): " + "; ".join(differ))
 
     table, md = grid_tables(cells)
+    selection = select_training_seeds(cells)
+    if selection:
+        md += "\nTraining seed chosen on the validation seeds:\n\n" + selection_markdown(selection)
     sources = {str(p): {"eval_seeds": g.get("eval_seeds"), "trials": g.get("trials"),
                         "overrides": g.get("overrides")} for p, g in grids}
     if len({json.dumps([v["eval_seeds"], v["trials"]]) for v in sources.values()}) > 1:
@@ -163,7 +168,7 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
                for k in TRAINING},
             "training": first.get("training") if all(g.get("training") == first.get("training") for _, g in grids)
             else None,
-            "checked_on_saved_runs": None not in recipes, "sources": sources}
+            "checked_on_saved_runs": None not in recipes, "selection": selection, "sources": sources}
     Path(out).mkdir(parents=True, exist_ok=True)
     write_json(Path(out) / "results.json", data)
     (Path(out) / "table.md").write_text(md)
