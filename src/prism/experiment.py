@@ -134,11 +134,9 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
              train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None,
              data_from: Path | None = None, checkpoint: str = "final", parallel_tasks: bool = False,
              select_on: tuple[int, ...] = ()) -> dict:
+    from .grid_merge import declared_training
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
-
-    from .grid_merge import declared_training
-
     from .seed_selection import check_selection, select_training_seeds, selection_markdown
 
     checked = check_training(policies, recipe, overrides, encoder_id)[0]
@@ -178,7 +176,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     cells = []
     for runs, trained in trained_batches():
         for (task, policy, seed, name), (final_dir, seconds_train) in zip(runs, trained):
-            policy_dir, selected = _selected_policy(final_dir, checkpoint)
+            policy_dir, extra = _selected_policy(final_dir, checkpoint)
             result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
                                                    out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint),
                                                    trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=1,
@@ -188,12 +186,12 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
                                          out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint, True),
                                          trials=trials, eval_seeds=tuple(select_on), num_envs=num_envs, videos=0,
                                          temporal_ensemble=temporal_ensemble)
-                selected["validation"] = {"seeds": list(select_on), "success": val["success"],
+                extra["validation"] = {"seeds": list(select_on), "success": val["success"],
                                           "successes": val["successes"], "trials": val["trials"],
                                           "reached_decision": val.get("reached_decision")}
-            cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval, selected))
+            cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval, extra))
             print(f"{name}: success {result['success']:.2f} ({result['successes']}/{result['trials']})"
-                  + (f", validation {selected['validation']['success']:.2f}" if select_on else ""))
+                  + (f", validation {extra['validation']['success']:.2f}" if select_on else ""))
             write_json(out / "results.json", {"cells": cells})
     table, md = grid_tables(cells)
     selection = select_training_seeds(cells) if select_on else []
@@ -240,13 +238,13 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
     trained = train_in_parallel(configs, processes=train_processes)
     cells = []
     for (n, seed, name), (final_dir, seconds_train) in zip(runs, trained):
-        policy_dir, selected = _selected_policy(final_dir, checkpoint)
+        policy_dir, extra = _selected_policy(final_dir, checkpoint)
         result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
                                                out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint),
                                                trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=0,
                                                temporal_ensemble=temporal_ensemble)
         cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval,
-                               {"n": n, **selected}))
+                               {"n": n, **extra}))
         print(f"n={n} seed={seed}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
         write_json(out / "results.json", {"cells": cells})
     data = {"task": task, "variant": variant, "policy": policy, "cells": cells, "memory_steps": memory,
