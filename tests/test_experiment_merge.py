@@ -184,6 +184,10 @@ def test_merge_compares_the_resolved_recipes_of_grids_whose_runs_are_elsewhere(t
               training=training("lite_switches"))
     with pytest.raises(ValueError, match=r"resolved with the overrides\): model.normalize_language: None vs True"):
         merge_grids([a, c], tmp_path / "merged2")
+    # a grid written before a config field existed (data.val_demos) reads it as its default
+    old = {k: v for k, v in training("lite").items() if k != "data.val_demos"}
+    e = _grid(tmp_path, "e", [_cell("prism", "RetrieveFruit", 5)], recipe="lite.yaml", overrides=[], training=old)
+    assert merge_grids([a, e], tmp_path / "merged4")["training"] == training("lite")
     # an older grid without the record is compared on its recipe name and overrides, as before
     d = _grid(tmp_path, "d", [_cell("prism", "RetrieveOil", 2)], overrides=lite_overrides)
     with pytest.raises(ValueError, match="trained differently.*recipe: 'lite.yaml'"):

@@ -45,10 +45,21 @@ def declared_training(run_config) -> dict:
             if k not in _DECLARED_PER_RUN and k not in RESUMABLE_CHANGES}
 
 
+def _declared(grid: dict) -> dict | None:
+    """A grid's declared training, with config fields added since it was written read as their
+    defaults (as a resumed run reads its saved config.yaml)."""
+    from .run_config import RunConfig
+
+    if grid.get("training") is None:
+        return None
+    return {**declared_training(RunConfig.from_dict({})), **grid["training"]}
+
+
 def _require_same_training(first_path: Path, first: dict, path: Path, grid: dict) -> None:
     """Grids whose runs are not all here: compare the resolved recipes where both grids recorded them."""
     if "training" in first and "training" in grid:
-        differ = _differences(first["training"], grid["training"], first["training"].keys() | grid["training"].keys())
+        a, b = _declared(first), _declared(grid)
+        differ = _differences(a, b, a.keys() | b.keys())
         if differ:
             raise ValueError(f"{path} was trained differently from {first_path}, so its cells would not be "
                              "comparable in one table (their recipes, resolved with the overrides): " + "; ".join(differ))
@@ -166,8 +177,7 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
             # the grids' own statement where they agree (None where only the saved runs showed them equal)
             **{k: first.get(k) if all(_setting(g, k) == _setting(first, k) for _, g in grids) else None
                for k in TRAINING},
-            "training": first.get("training") if all(g.get("training") == first.get("training") for _, g in grids)
-            else None,
+            "training": _declared(first) if all(_declared(g) == _declared(first) for _, g in grids) else None,
             "checked_on_saved_runs": None not in recipes, "selection": selection, "sources": sources}
     Path(out).mkdir(parents=True, exist_ok=True)
     write_json(Path(out) / "results.json", data)

@@ -6,8 +6,9 @@ same demos and validates on the same ones: seeds stay comparable. The trainer co
 behaviour-cloning loss over every window of those demos every ``train.val_every`` steps and keeps
 the weights with the lowest one as ``policy_best_val/``.
 
-A low validation loss is not a high closed-loop success rate (README, "Does the validation loss
-pick the checkpoint?"); the loss says whether the policy fits unseen demonstrations of the task.
+A low validation loss is not a high closed-loop success rate (README, "Does the held-out loss
+pick the policy?": it marked the best training length, not the best training seed); the loss says
+whether the policy fits unseen demonstrations of the task.
 """
 
 from __future__ import annotations
