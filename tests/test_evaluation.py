@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from prism.evaluation.agents import PolicyAgent
+from prism.evaluation.agents import EnsembleAgent, PolicyAgent
 from prism.evaluation.runner import EVAL_SEED_BASE, RolloutConfig, run_rollouts
 from prism.evaluation.report import category_table, markdown_table
 
@@ -142,6 +142,84 @@ def test_ensembled_rollouts_still_solve_the_cue_task():
     res = run_rollouts(PolicyAgent(CueMemoryPolicy(True), adapter, memory_stride=2, temporal_ensemble=0.0),
                        cfg(trials=3), progress=False)
     assert res.success_rate == 1.0
+
+
+class OffsetChunks(ScriptedChunks):
+    """ScriptedChunks shifted by a constant: a stand-in for policies trained on other seeds."""
+
+    def __init__(self, offset, chunk_size=4):
+        super().__init__(chunk_size=chunk_size)
+        self.offset = offset
+
+    def select_action(self, obs):
+        return super().select_action(obs) + self.offset
+
+
+@pytest.mark.parametrize("reduce", ["mean", "median"])
+def test_an_ensemble_of_one_policy_twice_acts_as_that_policy(reduce):
+    single = _act(PolicyAgent(ScriptedChunks(), adapter, memory_stride=2), 3)
+    twice = _act(EnsembleAgent([(ScriptedChunks(), adapter), (ScriptedChunks(), adapter)], memory_stride=2,
+                               reduce=reduce), 3)
+    for a, b in zip(single, twice):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_ensemble_combines_members_by_mean_or_median_and_feeds_back_the_executed_action():
+    members = [OffsetChunks(0.0), OffsetChunks(1.0), OffsetChunks(5.0)]
+    mean = _act(EnsembleAgent([(m, adapter) for m in members], memory_stride=2), 2)
+    np.testing.assert_allclose(mean[1][0, :, 0], [12.0, 13.0])  # chunk 1 is [10, 11] + mean offset 2
+    for m in members:  # every member is told what was executed, not its own first action
+        assert m.seen_prev[0] is None and m.seen_prev[1][0, 0].item() == pytest.approx(2.0)
+    median = _act(EnsembleAgent([(OffsetChunks(o), adapter) for o in (0.0, 1.0, 5.0)], memory_stride=2,
+                                reduce="median"), 1)
+    np.testing.assert_allclose(median[0][0, :, 0], [1.0, 2.0])  # the outlier member (5) does not move it
+    pair = _act(EnsembleAgent([(OffsetChunks(o), adapter) for o in (0.0, 1.0)], memory_stride=2, reduce="median"), 1)
+    np.testing.assert_allclose(pair[0][0, :, 0], [0.5, 1.5])  # two members: the median is their mean
+
+
+def test_ensemble_resets_every_member_and_cuts_chunks_to_the_shortest():
+    long, short = ScriptedChunks(chunk_size=6), ScriptedChunks(chunk_size=4)
+    agent = EnsembleAgent([(long, adapter), (short, adapter)], memory_stride=2, temporal_ensemble=0.0)
+    _act(agent, 3)
+    assert long.calls == short.calls == 3
+    after = _act(agent, 1)[0]  # _act resets: both members start again at chunk 0
+    assert long.calls == short.calls == 1 and after[0, :, 0].tolist() == [0, 1]
+
+
+def test_ensemble_refuses_bad_members():
+    with pytest.raises(ValueError, match="at least 2"):
+        EnsembleAgent([(ScriptedChunks(), adapter)])
+    with pytest.raises(ValueError, match="reduction"):
+        EnsembleAgent([(ScriptedChunks(), adapter)] * 2, reduce="max")
+    with pytest.raises(ValueError, match="chunk_size"):  # the second member's chunk cannot cover the stride
+        EnsembleAgent([(ScriptedChunks(chunk_size=4), adapter), (ScriptedChunks(chunk_size=2), adapter)],
+                      memory_stride=3)
+    other_dim = ScriptedChunks()
+    other_dim.action_dim = 3
+    with pytest.raises(ValueError, match="action sizes"):
+        _act(EnsembleAgent([(ScriptedChunks(), adapter), (other_dim, adapter)], memory_stride=2), 1)
+
+
+def test_ensemble_runs_through_the_runner():
+    agent = EnsembleAgent([(CueMemoryPolicy(True), adapter), (CueMemoryPolicy(True), adapter)], memory_stride=2)
+    assert run_rollouts(agent, cfg(trials=3), progress=False).success_rate == 1.0
+
+
+def test_checkpoints_that_cannot_act_together_are_refused():
+    from prism.evaluate import EvaluationError, check_ensemble
+
+    def ckpt(stride=8, coords=False, action_dim=11):
+        policy = SimpleNamespace(name="prism", config=SimpleNamespace(action_dim=action_dim))
+        return SimpleNamespace(path=f"run{stride}", memory_stride=stride, policy=policy,
+                               env_options=lambda: {"object_coords": True} if coords else {})
+
+    check_ensemble([ckpt(), ckpt()])
+    with pytest.raises(EvaluationError, match="memory strides"):
+        check_ensemble([ckpt(8), ckpt(4)])
+    with pytest.raises(EvaluationError, match="object coordinates"):
+        check_ensemble([ckpt(), ckpt(coords=True)])
+    with pytest.raises(EvaluationError, match="action sizes"):
+        check_ensemble([ckpt(), ckpt(action_dim=7)])
 
 
 def test_crashed_env_is_reported_and_retried(tmp_path):

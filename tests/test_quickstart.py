@@ -39,6 +39,15 @@ def test_quickstart_smoke_end_to_end(tmp_path):
     tr = tracer.trace(str(out / "runs" / "prism" / "policy"), "CookMeat", 1_000_000, every=10, horizon=30)
     assert tr["steps"] <= 30 and [r["step"] for r in tr["trace"]][:3] == [10, 20, 30]
     assert tr["trace"][0]["fixtures"] and len(tr["trace"][0]["eef"]) == 3
+    # prism eval with several checkpoints: they act as one ensemble, recorded as such
+    ens = tmp_path / "ensemble.json"
+    members = [str(out / "runs" / name / "policy") for name in ("prism", "prism-nomem")]
+    assert main(["eval", *members, "--task", "CookMeat", "--trials", "1", "--videos", "0", "--num-envs", "1",
+                 "--ensemble", "median", "--json", str(ens)]) == 0
+    ens_result = json.loads(ens.read_text())
+    assert ens_result["policy"] == "mixed-ensemble2" and ens_result["ensemble"] == members
+    assert ens_result["ensemble_reduce"] == "median" and ens_result["tasks"]["CookMeat"]["trials"] == 1
+    assert main(["eval", members[0], str(tmp_path / "missing"), "--task", "CookMeat", "--json", str(ens)]) == 2
     # a rerun resumes: demonstrations, cache, training and evaluation are all reused
     assert main(["quickstart", "--smoke", "--task", "CookMeat", "--out", str(out)]) == 0
     again = json.loads((out / "result.json").read_text())

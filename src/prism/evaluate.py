@@ -1,12 +1,15 @@
 """Closed-loop evaluation of a trained policy in ReMemBench.
 
     prism eval runs/quickstart/policy --task CookMeat --trials 20 --seeds 0 1 --json out/eval.json
+    prism eval runs/seed0/policy runs/seed1/policy runs/seed2/policy --task CookMeat ...   # an ensemble
 
 Rollouts stream the policy (``reset`` + ``select_action``, one call every memory stride,
 executing that many actions of each chunk) with environments in parallel subprocesses. A
 crashed environment is reported and its trial retried. Writes per-task and per-category
 success with trial counts (JSON + markdown), MP4s of the first trials, and the mean
 post-attention gate value per step (PNG). Evaluation seeds never overlap collection seeds.
+Several checkpoints act as one ensemble: their chunks are averaged (``--ensemble median``: the
+elementwise median) at every call.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .evaluation.agents import PolicyAgent
+from .evaluation.agents import ENSEMBLE_REDUCTIONS, EnsembleAgent, PolicyAgent
 from .evaluation.report import category_table, markdown_table, plot_gate_trace, write_json, write_videos
 from .evaluation.runner import RolloutConfig, RolloutResult, run_rollouts
 from .train import TRAINING_DATA_FILE
@@ -101,16 +104,44 @@ class Checkpoint:
                                   f"policy expects state_dim={self.policy.config.state_dim}: another observation layout")
 
 
-def evaluate_checkpoint(ckpt: Checkpoint, cfg: RolloutConfig, device: str = "cpu", progress: bool = True,
-                        threads: int = 1, temporal_ensemble: float | None = None) -> RolloutResult:
-    """Closed-loop rollouts of a checkpoint. The thread count is fixed because closed loops amplify
-    float-level differences: the same seeds then give the same trials on the same machine."""
+def check_ensemble(ckpts: list[Checkpoint]) -> None:
+    """Members of an ensemble are called together, so they must share a memory stride and env options."""
+    strides = {c.memory_stride for c in ckpts}
+    if len(strides) > 1:
+        raise EvaluationError(f"ensemble members were trained with different memory strides "
+                              f"{[(str(c.path), c.memory_stride) for c in ckpts]}; pass --memory-stride to call all at one")
+    options = [c.env_options() for c in ckpts]
+    if any(o != options[0] for o in options):
+        raise EvaluationError(f"ensemble members need different environment options {options} "
+                              "(some read privileged object coordinates); ensemble policies with the same inputs")
+    dims = {c.policy.config.action_dim for c in ckpts}
+    if len(dims) > 1:
+        raise EvaluationError(f"ensemble members predict different action sizes {sorted(dims)}")
+
+
+def ensemble_name(ckpts: list[Checkpoint]) -> str:
+    names = {c.policy.name for c in ckpts}
+    return f"{names.pop() if len(names) == 1 else 'mixed'}-ensemble{len(ckpts)}"
+
+
+def evaluate_checkpoint(ckpt: Checkpoint | list[Checkpoint], cfg: RolloutConfig, device: str = "cpu",
+                        progress: bool = True, threads: int = 1, temporal_ensemble: float | None = None,
+                        ensemble_reduce: str = "mean") -> RolloutResult:
+    """Closed-loop rollouts of a checkpoint, or of several acting as one ensemble (their chunks combined
+    by ``ensemble_reduce``). The thread count is fixed because closed loops amplify float-level
+    differences: the same seeds then give the same trials on the same machine."""
     import torch
 
     torch.set_num_threads(threads)
-    cfg = dataclasses.replace(cfg, env_kwargs={**ckpt.env_options(), **cfg.env_kwargs})
-    agent = PolicyAgent(ckpt.policy, ckpt.adapter, memory_stride=ckpt.memory_stride, device=device,
-                        temporal_ensemble=temporal_ensemble)
+    ckpts = ckpt if isinstance(ckpt, list) else [ckpt]
+    cfg = dataclasses.replace(cfg, env_kwargs={**ckpts[0].env_options(), **cfg.env_kwargs})
+    if len(ckpts) == 1:
+        agent = PolicyAgent(ckpts[0].policy, ckpts[0].adapter, memory_stride=ckpts[0].memory_stride, device=device,
+                            temporal_ensemble=temporal_ensemble)
+    else:
+        check_ensemble(ckpts)
+        agent = EnsembleAgent([(c.policy, c.adapter) for c in ckpts], memory_stride=ckpts[0].memory_stride,
+                              device=device, temporal_ensemble=temporal_ensemble, reduce=ensemble_reduce)
     return run_rollouts(agent, cfg, progress=progress)
 
 
@@ -133,7 +164,8 @@ def write_report(results: list[RolloutResult], out_dir: Path, json_path: Path, p
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("checkpoint", type=Path, help="policy folder written by `prism train` (or its run folder)")
+    p.add_argument("checkpoint", type=Path, nargs="+",
+                   help="policy folder written by `prism train` (or its run folder); several act as one ensemble")
     p.add_argument("--task", nargs="+", required=True, help="ReMemBench task name(s), e.g. CookMeat")
     p.add_argument("--variant", default="lite", choices=["lite", "full"])
     p.add_argument("--trials", type=int, default=10, help="trials per evaluation seed")
@@ -149,6 +181,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--temporal-ensemble", type=float, metavar="M",
                    help="execute a weighted mean of the overlapping chunks' predictions for each step, weights "
                         "exp(-M * i), i = 0 the oldest (ACT's temporal ensembling; 0: plain mean); default off")
+    p.add_argument("--ensemble", choices=ENSEMBLE_REDUCTIONS, default="mean",
+                   help="with several checkpoints: combine their predicted chunks by this elementwise statistic "
+                        "(each member streams its own memory and is fed the executed action)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--allow-other-task", action="store_true", help="evaluate on a task the checkpoint was not trained on")
 
@@ -162,22 +197,31 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     try:
-        ckpt = Checkpoint.load(args.checkpoint, args.memory_stride)
-        for t in args.task:
-            ckpt.check_task(t, args.allow_other_task)
-            ckpt.check_layout(t, args.variant, args.camera_size)
+        ckpts = [Checkpoint.load(path, args.memory_stride) for path in args.checkpoint]
+        for ckpt in ckpts:
+            for t in args.task:
+                ckpt.check_task(t, args.allow_other_task)
+                ckpt.check_layout(t, args.variant, args.camera_size)
+        if len(ckpts) > 1:
+            check_ensemble(ckpts)
     except (EvaluationError, FileNotFoundError, KeyError, ValueError) as e:
         print(f"prism eval: {e}", file=sys.stderr)
         return 2
+    ensemble = len(ckpts) > 1
     out_dir = args.out or args.json.parent
     results = []
     for t in args.task:
         cfg = RolloutConfig(task=t, variant=args.variant, trials=args.trials, seeds=tuple(args.seeds),
                             num_envs=args.num_envs, video_trials=args.videos, retries=args.retries,
                             camera_size=args.camera_size)
-        results.append(evaluate_checkpoint(ckpt, cfg, args.device, temporal_ensemble=args.temporal_ensemble))
-    data = write_report(results, out_dir, args.json, ckpt.policy.name, str(ckpt.path), ckpt.memory_stride,
-                        extra={"temporal_ensemble": args.temporal_ensemble})
+        results.append(evaluate_checkpoint(ckpts if ensemble else ckpts[0], cfg, args.device,
+                                           temporal_ensemble=args.temporal_ensemble, ensemble_reduce=args.ensemble))
+    extra = {"temporal_ensemble": args.temporal_ensemble}
+    if ensemble:
+        extra |= {"ensemble": [str(c.path) for c in ckpts], "ensemble_reduce": args.ensemble}
+    name = ensemble_name(ckpts) if ensemble else ckpts[0].policy.name
+    data = write_report(results, out_dir, args.json, name, ", ".join(str(c.path) for c in ckpts),
+                        ckpts[0].memory_stride, extra=extra)
     print(data["markdown"])
     print(f"wrote {args.json}")
     return 0

@@ -1,6 +1,7 @@
-"""What acts in a closed-loop rollout: a trained policy (streaming), or the task's scripted expert.
+"""What acts in a closed-loop rollout: a trained policy (streaming), an ensemble of policies, or the
+task's scripted expert.
 
-Both go through the same runner, so a rollout of the expert checks the evaluator itself.
+All go through the same runner, so a rollout of the expert checks the evaluator itself.
 """
 
 from __future__ import annotations
@@ -20,6 +21,12 @@ def mean_gate(policy: torch.nn.Module) -> torch.Tensor | None:
     if not vals:
         return None
     return torch.stack(vals).mean(0)
+
+
+def _check_stride(policy, memory_stride: int) -> None:
+    if memory_stride > policy.config.chunk_size:
+        raise ValueError(f"memory_stride ({memory_stride}) exceeds the policy's chunk_size "
+                         f"({policy.config.chunk_size}): a chunk must cover the steps between calls")
 
 
 class PolicyAgent:
@@ -44,9 +51,7 @@ class PolicyAgent:
         self.adapter = adapter
         self.stride = memory_stride
         self.device = torch.device(device)
-        if memory_stride > policy.config.chunk_size:
-            raise ValueError(f"memory_stride ({memory_stride}) exceeds the policy's chunk_size "
-                             f"({policy.config.chunk_size}): a chunk must cover the steps between calls")
+        _check_stride(policy, memory_stride)
         if temporal_ensemble is not None and not math.isfinite(temporal_ensemble):
             raise ValueError(f"temporal_ensemble must be a finite number or None, got {temporal_ensemble}")
         self.temporal_ensemble = temporal_ensemble
@@ -60,16 +65,24 @@ class PolicyAgent:
         self._pending = []
         self.gate_trace = []
 
-    @torch.no_grad()
-    def act(self, obs: Sequence[dict], infos: Sequence[dict]) -> np.ndarray:
-        """(num_envs, memory_stride, action_dim) actions to execute before the next call."""
-        inputs = {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in self.adapter(obs).items()}
+    def _predict(self, policy, adapter, obs: Sequence[dict]) -> torch.Tensor:
+        """One policy's (num_envs, chunk_size, action_dim) chunk, fed the action executed last."""
+        inputs = {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in adapter(obs).items()}
         if self._prev is not None:
             inputs["action"] = self._prev
-        chunk = self.policy.select_action(inputs)
+        return policy.select_action(inputs)
+
+    def _chunk(self, obs: Sequence[dict]) -> torch.Tensor:
+        chunk = self._predict(self.policy, self.adapter, obs)
         gate = mean_gate(self.policy)
         if gate is not None:
             self.gate_trace.append(gate.cpu().numpy())
+        return chunk
+
+    @torch.no_grad()
+    def act(self, obs: Sequence[dict], infos: Sequence[dict]) -> np.ndarray:
+        """(num_envs, memory_stride, action_dim) actions to execute before the next call."""
+        chunk = self._chunk(obs)
         executed = chunk[:, : self.stride]
         if self.temporal_ensemble is not None:
             preds = self._pending + [chunk]
@@ -79,6 +92,50 @@ class PolicyAgent:
             self._pending = [p[:, self.stride:] for p in preds if p.shape[1] >= 2 * self.stride]
         self._prev = executed[:, 0]
         return executed.cpu().numpy()
+
+
+ENSEMBLE_REDUCTIONS = ("mean", "median")
+
+
+class EnsembleAgent(PolicyAgent):
+    """Several policies acting as one, e.g. the same recipe trained on different training seeds.
+
+    At every call each member predicts a chunk from its own streaming memory (each reads its own
+    adapter's inputs) and the executed chunk is their elementwise ``mean`` or ``median``. Every
+    member is fed back the action actually executed, as a single policy is, so each memory holds
+    what happened, not what that member alone would have done. Chunks longer than the shortest
+    member's are cut to it. Temporal ensembling, if set, then runs on the combined chunks.
+    """
+
+    def __init__(self, members: Sequence[tuple[Any, Callable[[Sequence[dict]], dict]]], memory_stride: int = 1,
+                 device: str | torch.device = "cpu", temporal_ensemble: float | None = None, reduce: str = "mean"):
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least 2 policies, got {len(members)}")
+        if reduce not in ENSEMBLE_REDUCTIONS:
+            raise ValueError(f"unknown ensemble reduction {reduce!r}; choose one of {ENSEMBLE_REDUCTIONS}")
+        for policy, _ in members[1:]:
+            _check_stride(policy, memory_stride)
+        super().__init__(members[0][0], members[0][1], memory_stride, device, temporal_ensemble)
+        self.members = [(p.eval().to(device), a) for p, a in members]
+        self.reduce = reduce
+
+    def reset(self, num_envs: int) -> None:
+        super().reset(num_envs)
+        for policy, _ in self.members[1:]:
+            policy.reset(num_envs)
+
+    def _chunk(self, obs: Sequence[dict]) -> torch.Tensor:
+        chunks = [self._predict(p, a, obs) for p, a in self.members]
+        if len({c.shape[-1] for c in chunks}) > 1:
+            raise ValueError(f"ensemble members predict different action sizes {[c.shape[-1] for c in chunks]}")
+        horizon = min(c.shape[1] for c in chunks)
+        stacked = torch.stack([c[:, :horizon] for c in chunks])
+        # quantile interpolates: with two members the median is their mean, not the lower one
+        chunk = stacked.mean(0) if self.reduce == "mean" else torch.quantile(stacked, 0.5, dim=0)
+        gates = [g for p, _ in self.members if (g := mean_gate(p)) is not None]
+        if gates:
+            self.gate_trace.append(torch.stack(gates).mean(0).cpu().numpy())
+        return chunk
 
 
 class ExpertAgent:
