@@ -146,6 +146,25 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
     assert row["test_success"] == grid["cells"][row["chosen_seed"]]["success"]
     assert (chosen / "runs" / "CookMeat-lite-prism-seed1" / "eval-select" / "eval.json").exists()
     assert "chosen on validation seeds 5, reported on test seeds 0" in (chosen / "table.md").read_text()
+    # --ensemble: the same grid again, resumed; the two seeds' policies are also evaluated as one, on both seed sets
+    before_cells = grid["cells"]
+    with pytest.raises(ValueError, match="give two or more"):
+        main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2", "--ensemble",
+              "mean", "--perturb", "0.1", "--data-from", str(out / "data"), "--out", str(tmp_path / "bad"), *toy])
+    assert main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2", "--trials",
+                 "1", "--seeds", "0", "1", "--eval-seeds", "0", "--select-on", "5", "--perturb", "0.1", "--ensemble",
+                 "mean", "--data-from", str(out / "data"), "--out", str(chosen), *toy]) == 0
+    grid = json.loads((chosen / "results.json").read_text())
+    assert [c["success"] for c in grid["cells"]] == [c["success"] for c in before_cells]
+    assert all(c["seconds_eval"] == 0.0 for c in grid["cells"])  # the runs' evaluations were read back
+    ens = grid["ensembles"]
+    assert grid["ensemble"] == "mean" and len(ens) == 1 and ens[0]["seeds"] == [0, 1] and ens[0]["trials"] == 1
+    assert ens[0]["checkpoints"] == [c["checkpoint"] for c in grid["cells"]]
+    assert ens[0]["validation"]["seeds"] == [5] and ens[0]["validation"]["trials"] == 1
+    saved = json.loads((chosen / "ensembles" / "CookMeat-lite-prism-seeds0-1-mean" / "eval.json").read_text())
+    assert saved["settings"]["checkpoint"] == ens[0]["checkpoints"] and saved["settings"]["ensemble_reduce"] == "mean"
+    assert (chosen / "ensembles" / "CookMeat-lite-prism-seeds0-1-mean-select" / "eval.json").exists()
+    assert "acting as one (mean of their chunks)" in (chosen / "table.md").read_text()
     # --parallel-tasks: every task's runs in one pool of training processes, the same cells as task by task
     both = tmp_path / "both"
     shutil.copytree(out / "data", both / "data")  # CookMeat's demonstrations are there; RetrieveFruit's are not

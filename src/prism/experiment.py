@@ -133,15 +133,17 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
              train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None,
              data_from: Path | None = None, checkpoint: str = "final", parallel_tasks: bool = False,
-             select_on: tuple[int, ...] = ()) -> dict:
+             select_on: tuple[int, ...] = (), ensemble: str | None = None) -> dict:
     from .grid_merge import declared_training
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
+    from .seed_ensembles import check_ensemble_choice
     from .seed_selection import check_selection, select_training_seeds, selection_markdown
 
     checked = check_training(policies, recipe, overrides, encoder_id)[0]
     check_checkpoint_choice(checkpoint, checked)
     check_selection(select_on, eval_seeds, seeds)
+    check_ensemble_choice(ensemble, seeds)
     training = declared_training(checked)
     # one dataset per task for every policy; with object coordinates if any policy reads them
     coords = needs_object_coords(policies)
@@ -198,16 +200,52 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     if selection:
         md += "\nTraining seed chosen on validation seeds " + ", ".join(map(str, select_on)) + \
               ", reported on test seeds " + ", ".join(map(str, eval_seeds)) + ":\n\n" + selection_markdown(selection)
+    ensembles = evaluate_seed_ensembles(cells, out, ensemble, variant=variant, trials=trials, eval_seeds=eval_seeds,
+                                        select_on=select_on, num_envs=num_envs, temporal_ensemble=temporal_ensemble,
+                                        checkpoint=checkpoint) if ensemble else []
+    if ensembles:
+        from .seed_ensembles import ensemble_markdown
+
+        md += f"\nThe training seeds' policies acting as one ({ensemble} of their chunks):\n\n" + \
+              ensemble_markdown(ensembles)
     (out / "table.md").write_text(md)
     data = {"cells": cells, "categories": table, "markdown": md, "tasks": tasks, "policies": policies,
             "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "variant": variant, "recipe": recipe, "overrides": list(overrides), "training": training,
             "collect_perturb": perturb,
             "encoder_id": encoder_id, "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint,
-            "select_on": list(select_on), "selection": selection, "data_dir": str(data_dir)}
+            "select_on": list(select_on), "selection": selection, "ensemble": ensemble, "ensembles": ensembles,
+            "data_dir": str(data_dir)}
     write_json(out / "results.json", data)
     print(md)
     return data
+
+
+def evaluate_seed_ensembles(cells: list[dict], out: Path, reduce: str, *, variant: str, trials: int,
+                            eval_seeds: tuple[int, ...], select_on: tuple[int, ...] = (), num_envs: int = 2,
+                            temporal_ensemble: float | None = None, checkpoint: str = "final") -> list[dict]:
+    """Per task and policy with two or more training seeds: their policies evaluated as one ensemble on
+    the test seeds (and the validation seeds where given), each evaluation resumable."""
+    from .pipeline import evaluate_policy
+    from .seed_ensembles import ensemble_folder, ensemble_groups, ensemble_row
+
+    execution = _eval_folder(temporal_ensemble, checkpoint)[len("eval"):]  # e.g. "-bestval", as runs' folders
+    rows = []
+    for (task, policy), mine in ensemble_groups(cells).items():
+        dirs, seeds = [Path(c["checkpoint"]) for c in mine], [c["seed"] for c in mine]
+        name = f"{policy}-ensemble{len(mine)}"
+        kw = dict(trials=trials, num_envs=num_envs, temporal_ensemble=temporal_ensemble, ensemble_reduce=reduce)
+        folder = ensemble_folder(out, task, variant, policy, seeds, reduce, execution=execution)
+        result, _ = evaluate_policy(name, task, variant, dirs, folder, eval_seeds=eval_seeds, videos=1, **kw)
+        validation = None
+        if select_on:
+            validation, _ = evaluate_policy(name, task, variant, dirs,
+                                            ensemble_folder(out, task, variant, policy, seeds, reduce, True, execution),
+                                            eval_seeds=tuple(select_on), videos=0, **kw)
+            validation = {**validation, "seeds": list(select_on)}
+        rows.append(ensemble_row(task, policy, mine, reduce, result, validation))
+        print(f"{task} {name} (seeds {seeds}): success {result['success']:.2f} ({result['successes']}/{result['trials']})")
+    return rows
 
 
 def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism", seeds: list[int] = (0,),
@@ -321,6 +359,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="validation evaluation seeds: evaluate every run on them too, choose per task and policy "
                         "the training seed that did best there, and report its success on --eval-seeds (which "
                         "must not overlap) beside the mean over seeds (needs two or more --seeds)")
+    g.add_argument("--ensemble", choices=["mean", "median"],
+                   help="also evaluate, per task and policy, the policies of all training seeds acting as one "
+                        "(prism eval A B C --ensemble; their chunks combined by this statistic) on --eval-seeds and "
+                        "any --select-on seeds, reported beside the mean and best seed (needs two or more --seeds)")
     g.add_argument("--parallel-tasks", action="store_true",
                    help="collect every task's demonstrations first, then train the runs of all tasks "
                         "--train-processes at a time (uses every process even with one policy and seed; "
@@ -351,7 +393,7 @@ def run(args: argparse.Namespace) -> int:
                   temporal_ensemble=args.temporal_ensemble, data_from=args.data_from, checkpoint=args.checkpoint)
     if args.experiment == "grid":
         run_grid(args.tasks, args.policies, args.seeds, args.out, parallel_tasks=args.parallel_tasks,
-                 select_on=tuple(args.select_on), **common)
+                 select_on=tuple(args.select_on), ensemble=args.ensemble, **common)
     else:
         run_scaling(args.task, args.n, args.out, policy=args.policy, seeds=args.seeds, **common)
     print(f"wrote {args.out / 'results.json'}")

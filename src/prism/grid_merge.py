@@ -18,6 +18,7 @@ from pathlib import Path
 
 from .evaluation.report import write_json
 from .experiment import grid_tables
+from .seed_ensembles import ensemble_markdown
 from .seed_selection import select_training_seeds, selection_markdown
 
 # grid settings every merged grid must share: the data and how the policies act
@@ -145,6 +146,19 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
             cells.append({**c, "source": str(path)})
     if not cells:
         raise ValueError(f"no cells of {policies} in these grids" if policies else "these grids have no cells")
+    ensembles, ensembled = [], {}
+    # seed ensembles add rows beside the cells and change none, so grids with and without them merge; each row was
+    # evaluated where its members were and is carried over as it is (it names its own reduction)
+    for path, grid in grids:
+        for row in grid.get("ensembles") or []:
+            if policies is not None and row["policy"] not in policies:
+                continue
+            key = (row["policy"], row["task"])
+            if key in ensembled:
+                raise ValueError(f"an ensemble of {row['policy']} on {row['task']} is in both {ensembled[key]} and "
+                                 f"{path}; merge the grids' runs into one grid to ensemble all their seeds")
+            ensembled[key] = path
+            ensembles.append({**row, "source": str(path)})
 
     recipes = [saved_recipe(c.get("checkpoint")) for c in cells]
     if None in recipes:  # some runs are elsewhere: the grids' own statement of the training must agree
@@ -164,6 +178,8 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
     selection = select_training_seeds(cells)
     if selection:
         md += "\nTraining seed chosen on the validation seeds:\n\n" + selection_markdown(selection)
+    if ensembles:
+        md += "\nThe training seeds' policies acting as one:\n\n" + ensemble_markdown(ensembles)
     sources = {str(p): {"eval_seeds": g.get("eval_seeds"), "trials": g.get("trials"),
                         "overrides": g.get("overrides")} for p, g in grids}
     if len({json.dumps([v["eval_seeds"], v["trials"]]) for v in sources.values()}) > 1:
@@ -178,7 +194,8 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
             **{k: first.get(k) if all(_setting(g, k) == _setting(first, k) for _, g in grids) else None
                for k in TRAINING},
             "training": _declared(first) if all(_declared(g) == _declared(first) for _, g in grids) else None,
-            "checked_on_saved_runs": None not in recipes, "selection": selection, "sources": sources}
+            "checked_on_saved_runs": None not in recipes, "selection": selection, "ensembles": ensembles,
+            "sources": sources}
     Path(out).mkdir(parents=True, exist_ok=True)
     write_json(Path(out) / "results.json", data)
     (Path(out) / "table.md").write_text(md)

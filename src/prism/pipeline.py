@@ -178,31 +178,39 @@ def _last_logged_step(path: Path) -> int:
         return 0
 
 
-def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path, eval_dir: Path, *, trials: int = 20,
-                    eval_seeds: tuple[int, ...] = (0,), num_envs: int = 2, videos: int = 1,
-                    temporal_ensemble: float | None = None) -> tuple[dict, float]:
-    """Closed-loop evaluation of a trained policy; a finished evaluation with the same settings is
+def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | list[Path], eval_dir: Path, *,
+                    trials: int = 20, eval_seeds: tuple[int, ...] = (0,), num_envs: int = 2, videos: int = 1,
+                    temporal_ensemble: float | None = None, ensemble_reduce: str = "mean") -> tuple[dict, float]:
+    """Closed-loop evaluation of a trained policy, or of several policy folders acting as one ensemble
+    (their chunks combined by ``ensemble_reduce``); a finished evaluation with the same settings is
     read back instead of rerun. Returns (RolloutResult.to_dict(), seconds)."""
-    from .evaluate import Checkpoint, evaluate_checkpoint, write_report
+    from .evaluate import Checkpoint, check_ensemble, evaluate_checkpoint, write_report
     from .evaluation.runner import RolloutConfig
 
+    ensemble = isinstance(policy_dir, (list, tuple))
     eval_dir = Path(eval_dir)
     result_file = eval_dir / "eval.json"
-    settings = {"checkpoint": str(policy_dir), "task": task, "variant": variant, "trials": trials,
-                "eval_seeds": list(eval_seeds)}
+    settings = {"checkpoint": [str(p) for p in policy_dir] if ensemble else str(policy_dir), "task": task,
+                "variant": variant, "trials": trials, "eval_seeds": list(eval_seeds)}
     if temporal_ensemble is not None:  # absent when off, so evaluations saved before the option still match
         settings["temporal_ensemble"] = temporal_ensemble
+    if ensemble:
+        settings["ensemble_reduce"] = ensemble_reduce
     t0 = time.perf_counter()
     if result_file.exists():
         saved = json.loads(result_file.read_text())
         if saved.get("settings") == settings:
             return saved["tasks"][task], 0.0
-    ckpt = Checkpoint.load(policy_dir)
-    ckpt.check_task(task)
-    ckpt.check_layout(task, variant, 128)
+    ckpts = [Checkpoint.load(p) for p in (policy_dir if ensemble else [policy_dir])]
+    for ckpt in ckpts:
+        ckpt.check_task(task)
+        ckpt.check_layout(task, variant, 128)
+    if ensemble:
+        check_ensemble(ckpts)
     cfg = RolloutConfig(task=task, variant=variant, trials=trials, seeds=eval_seeds, num_envs=num_envs,
                         video_trials=videos)
-    rollout = evaluate_checkpoint(ckpt, cfg, temporal_ensemble=temporal_ensemble)
-    write_report([rollout], eval_dir, result_file, policy, str(policy_dir), ckpt.memory_stride,
-                 extra={"settings": settings})
+    rollout = evaluate_checkpoint(ckpts if ensemble else ckpts[0], cfg, temporal_ensemble=temporal_ensemble,
+                                  ensemble_reduce=ensemble_reduce)
+    label = ", ".join(settings["checkpoint"]) if ensemble else settings["checkpoint"]
+    write_report([rollout], eval_dir, result_file, policy, label, ckpts[0].memory_stride, extra={"settings": settings})
     return rollout.to_dict(), time.perf_counter() - t0

@@ -1,0 +1,95 @@
+"""Ensembles of training seeds: a grid's runs of one task and policy acting as one policy.
+
+``prism experiment grid --seeds 0 1 2 --ensemble mean`` evaluates, per task and policy, the
+policies of every training seed together (``prism eval A B C --ensemble mean``: each streams its
+own memory, their chunks are combined at every call) on the grid's evaluation seeds, and on its
+``--select-on`` validation seeds where given, and reports it beside the mean and the best single
+seed. It costs no training, only evaluation (each call runs every member).
+
+Each row of ``ensembles`` in a grid's results.json is self-contained (its members, its reduction),
+so ``prism experiment merge`` carries the rows over; they change no cell, so grids with and without
+ensembles merge.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .evaluation.agents import ENSEMBLE_REDUCTIONS
+
+
+def check_ensemble_choice(ensemble: str | None, train_seeds) -> None:
+    """Refuse, before any work, an ensemble that is unknown or would have one member."""
+    if ensemble is None:
+        return
+    if ensemble not in ENSEMBLE_REDUCTIONS:
+        raise ValueError(f"--ensemble must be one of {list(ENSEMBLE_REDUCTIONS)}, got {ensemble!r}")
+    if len(set(train_seeds)) < 2:
+        raise ValueError(f"--ensemble combines the policies of several training seeds, but --seeds is "
+                         f"{list(train_seeds)}: give two or more")
+
+
+def ensemble_groups(cells: list[dict]) -> dict[tuple[str, str], list[dict]]:
+    """(task, policy) -> its cells ordered by training seed, for every pair with two or more seeds."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for c in cells:
+        groups.setdefault((c["task"], c["policy"]), []).append(c)
+    return {k: sorted(v, key=lambda c: c["seed"]) for k, v in groups.items() if len(v) >= 2}
+
+
+def ensemble_folder(out: Path, task: str, variant: str, policy: str, seeds: list[int], reduce: str,
+                    validation: bool = False, execution: str = "") -> Path:
+    """Where one ensemble's evaluation lives; ``execution`` tags other evaluated checkpoints or
+    execution settings (e.g. ``-bestval``), so one setting never overwrites another."""
+    name = f"{task}-{variant}-{policy}-seeds{'-'.join(map(str, seeds))}-{reduce}{execution}"
+    return Path(out) / "ensembles" / (f"{name}-select" if validation else name)
+
+
+def _summary(result: dict) -> dict:
+    return {"success": result["success"], "successes": result["successes"], "trials": result["trials"],
+            "reached_decision": result.get("reached_decision")}
+
+
+def ensemble_row(task: str, policy: str, cells: list[dict], reduce: str, result: dict,
+                 validation: dict | None = None) -> dict:
+    """One ensemble's test result beside its members' mean and best test success."""
+    row = {"task": task, "policy": policy, "reduce": reduce, "seeds": [c["seed"] for c in cells],
+           "checkpoints": [c["checkpoint"] for c in cells], **_summary(result),
+           "milestones": result.get("milestones", {}),
+           "mean_member_success": round(sum(c["success"] for c in cells) / len(cells), 4),
+           "best_member_success": max(c["success"] for c in cells)}
+    if validation is not None:
+        row["validation"] = {"seeds": validation["seeds"], **_summary(validation)}
+        members = [c["validation"]["success"] for c in cells if c.get("validation")]
+        if len(members) == len(cells):
+            row["validation"]["mean_member_success"] = round(sum(members) / len(members), 4)
+    return row
+
+
+def ensemble_markdown(rows: list[dict]) -> str:
+    if not rows:
+        return ""
+    val = all("validation" in r for r in rows)
+    mixed = len({r["reduce"] for r in rows}) > 1  # merged grids may combine their seeds differently
+    head = "| task | policy | training seeds | ensemble, test | mean seed, test | best seed, test (picked on test) |"
+    head += " ensemble, validation | mean seed, validation |" if val else ""
+    lines = [head, "|---" * (8 if val else 6) + "|"]
+    for r in rows:
+        seeds = ", ".join(map(str, r["seeds"])) + (f" ({r['reduce']})" if mixed else "")
+        line = (f"| {r['task']} | {r['policy']} | {seeds} | {r['success']:.2f} "
+                f"({r['successes']}/{r['trials']}) | {r['mean_member_success']:.2f} | {r['best_member_success']:.2f} |")
+        if val:
+            v = r["validation"]
+            mean = v.get("mean_member_success")
+            line += f" {v['success']:.2f} ({v['successes']}/{v['trials']}) | " + \
+                    (f"{mean:.2f} |" if mean is not None else "– |")
+        lines.append(line)
+    n = len(rows)
+    tail = (f"| **mean** | | | **{sum(r['success'] for r in rows) / n:.2f}** | "
+            f"{sum(r['mean_member_success'] for r in rows) / n:.2f} | {sum(r['best_member_success'] for r in rows) / n:.2f} |")
+    if val:
+        means = [r["validation"].get("mean_member_success") for r in rows]
+        tail += f" {sum(r['validation']['success'] for r in rows) / n:.2f} | " + \
+                (f"{sum(means) / n:.2f} |" if None not in means else "– |")
+    lines.append(tail)
+    return "\n".join(lines) + "\n"

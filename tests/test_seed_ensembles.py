@@ -1,0 +1,89 @@
+"""Ensembles of training seeds in a grid: the checks, the table, and merged grids."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from prism.grid_merge import merge_grids
+from prism.seed_ensembles import check_ensemble_choice, ensemble_groups, ensemble_markdown, ensemble_row
+
+
+def _cell(task, seed, test, val=None, policy="prism"):
+    cell = {"policy": policy, "task": task, "seed": seed, "success": test / 20, "successes": test, "trials": 20,
+            "reached_decision": 20, "milestones": {}, "checkpoint": f"runs/{task}-{policy}-seed{seed}/policy"}
+    if val is not None:
+        cell["validation"] = {"seeds": [1], "success": val / 20, "successes": val, "trials": 20, "reached_decision": 20}
+    return cell
+
+
+def _result(k, seeds=(0,)):
+    return {"success": k / 20, "successes": k, "trials": 20, "reached_decision": 19, "milestones": {"x": k},
+            "seeds": list(seeds)}
+
+
+def test_ensemble_choice_is_checked_before_any_work():
+    check_ensemble_choice(None, [0])  # not asked: nothing to check
+    check_ensemble_choice("median", [0, 1])
+    with pytest.raises(ValueError, match="give two or more"):
+        check_ensemble_choice("mean", [3, 3])
+    with pytest.raises(ValueError, match="must be one of"):
+        check_ensemble_choice("max", [0, 1])
+
+
+def test_groups_need_two_seeds_and_rows_sit_beside_their_members():
+    cells = [_cell("RetrieveFruit", 2, 10, 12), _cell("RetrieveFruit", 0, 13, 11), _cell("RetrieveFruit", 1, 5, 8),
+             _cell("CookMeat", 0, 7)]  # one seed: no ensemble
+    groups = ensemble_groups(cells)
+    assert list(groups) == [("RetrieveFruit", "prism")]
+    mine = groups[("RetrieveFruit", "prism")]
+    assert [c["seed"] for c in mine] == [0, 1, 2]
+    row = ensemble_row("RetrieveFruit", "prism", mine, "mean", _result(16), _result(15, seeds=[1]) | {"seeds": [1]})
+    assert row["seeds"] == [0, 1, 2] and row["checkpoints"][1] == "runs/RetrieveFruit-prism-seed1/policy"
+    assert row["success"] == 0.8 and row["milestones"] == {"x": 16}
+    assert row["mean_member_success"] == pytest.approx(28 / 60, abs=1e-4) and row["best_member_success"] == 0.65
+    assert row["validation"] == {"seeds": [1], "success": 0.75, "successes": 15, "trials": 20, "reached_decision": 19,
+                                 "mean_member_success": pytest.approx(31 / 60, abs=1e-4)}
+    md = ensemble_markdown([row])
+    assert "| RetrieveFruit | prism | 0, 1, 2 | 0.80 (16/20) | 0.47 | 0.65 | 0.75 (15/20) | 0.52 |" in md
+    assert "| **mean** | | | **0.80** | 0.47 | 0.65 | 0.75 | 0.52 |" in md
+    plain = ensemble_markdown([ensemble_row("RetrieveFruit", "prism", mine, "median", _result(12))])
+    assert "validation" not in plain and "| RetrieveFruit | prism | 0, 1, 2 | 0.60 (12/20) | 0.47 | 0.65 |" in plain
+
+
+def _grid(tmp_path, name, cells, ensembles, ensemble="mean"):
+    grid = {"cells": cells, "tasks": sorted({c["task"] for c in cells}), "policies": ["prism"],
+            "train_seeds": sorted({c["seed"] for c in cells}), "eval_seeds": [0], "episodes": 50, "trials": 20,
+            "variant": "lite", "recipe": "lite_switches.yaml", "overrides": [], "collect_perturb": 0.15,
+            "encoder_id": "patch4", "temporal_ensemble": None, "ensemble": ensemble, "ensembles": ensembles}
+    path = tmp_path / name / "results.json"
+    path.parent.mkdir()
+    path.write_text(json.dumps(grid))
+    return path
+
+
+def test_merged_grids_carry_their_ensembles_and_refuse_a_second_of_the_same_pair(tmp_path):
+    fruit = [_cell("RetrieveFruit", 0, 13), _cell("RetrieveFruit", 1, 5)]
+    oil = [_cell("RetrieveOil", 0, 7), _cell("RetrieveOil", 1, 3)]
+    a = _grid(tmp_path, "a", fruit, [ensemble_row("RetrieveFruit", "prism", fruit, "mean", _result(16))])
+    b = _grid(tmp_path, "b", oil, [ensemble_row("RetrieveOil", "prism", oil, "mean", _result(8))])
+    data = merge_grids([a, b], tmp_path / "merged")
+    assert [(r["task"], r["successes"], r["source"]) for r in data["ensembles"]] == \
+        [("RetrieveFruit", 16, str(a)), ("RetrieveOil", 8, str(b))]
+    assert "| **mean** | | | **0.60** |" in (tmp_path / "merged" / "table.md").read_text()
+    # two ensembles of the same task and policy would be two answers to one question
+    c = _grid(tmp_path, "c", [_cell("RetrieveFruit", 2, 9), _cell("RetrieveFruit", 3, 9)],
+              [ensemble_row("RetrieveFruit", "prism", fruit, "mean", _result(12))])
+    with pytest.raises(ValueError, match="ensemble of prism on RetrieveFruit is in both"):
+        merge_grids([a, c], tmp_path / "merged2")
+    # ensembles change no cell: a grid from before the option merges, and a median row says it is one
+    cook = [_cell("CookMeat", 0, 7), _cell("CookMeat", 1, 7)]
+    d = _grid(tmp_path, "d", cook, [ensemble_row("CookMeat", "prism", cook, "median", _result(6))], ensemble="median")
+    e = _grid(tmp_path, "e", [_cell("RelocateBowls", 0, 0)], [])
+    old = json.loads(e.read_text())
+    del old["ensemble"], old["ensembles"]
+    e.write_text(json.dumps(old))
+    data = merge_grids([a, d, e], tmp_path / "merged3")
+    assert len(data["cells"]) == 5 and [r["reduce"] for r in data["ensembles"]] == ["mean", "median"]
+    assert "| CookMeat | prism | 0, 1 (median) | 0.30 (6/20) |" in (tmp_path / "merged3" / "table.md").read_text()
