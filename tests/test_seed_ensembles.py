@@ -50,6 +50,11 @@ def test_groups_need_two_seeds_and_rows_sit_beside_their_members():
     assert "| **mean** | | | **0.80** | 0.47 | 0.65 | 0.75 | 0.52 |" in md
     plain = ensemble_markdown([ensemble_row("RetrieveFruit", "prism", mine, "median", _result(12))])
     assert "validation" not in plain and "| RetrieveFruit | prism | 0, 1, 2 | 0.60 (12/20) | 0.47 | 0.65 |" in plain
+    # a second policy gets its own mean row, not one average over both
+    base = [_cell("RetrieveFruit", s, k, policy="prism-nomem") for s, k in ((0, 2), (1, 1))]
+    both = ensemble_markdown([ensemble_row("RetrieveFruit", "prism", mine, "mean", _result(16)),
+                              ensemble_row("RetrieveFruit", "prism-nomem", base, "mean", _result(3))])
+    assert "| **mean** | prism | | **0.80** |" in both and "| **mean** | prism-nomem | | **0.15** | 0.07 | 0.10 |" in both
 
 
 def _grid(tmp_path, name, cells, ensembles, ensemble="mean"):

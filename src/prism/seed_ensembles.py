@@ -84,12 +84,17 @@ def ensemble_markdown(rows: list[dict]) -> str:
             line += f" {v['success']:.2f} ({v['successes']}/{v['trials']}) | " + \
                     (f"{mean:.2f} |" if mean is not None else "– |")
         lines.append(line)
-    n = len(rows)
-    tail = (f"| **mean** | | | **{sum(r['success'] for r in rows) / n:.2f}** | "
-            f"{sum(r['mean_member_success'] for r in rows) / n:.2f} | {sum(r['best_member_success'] for r in rows) / n:.2f} |")
-    if val:
-        means = [r["validation"].get("mean_member_success") for r in rows]
-        tail += f" {sum(r['validation']['success'] for r in rows) / n:.2f} | " + \
-                (f"{sum(means) / n:.2f} |" if None not in means else "– |")
-    lines.append(tail)
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    for policy in policies:  # one mean row per policy: a memory policy and its baseline are not averaged together
+        mine = [r for r in rows if r["policy"] == policy]
+        n = len(mine)
+        label = f" {policy} " if len(policies) > 1 else " "
+        tail = (f"| **mean** |{label}| | **{sum(r['success'] for r in mine) / n:.2f}** | "
+                f"{sum(r['mean_member_success'] for r in mine) / n:.2f} | "
+                f"{sum(r['best_member_success'] for r in mine) / n:.2f} |")
+        if val:
+            means = [r["validation"].get("mean_member_success") for r in mine]
+            tail += f" {sum(r['validation']['success'] for r in mine) / n:.2f} | " + \
+                    (f"{sum(means) / n:.2f} |" if None not in means else "– |")
+        lines.append(tail)
     return "\n".join(lines) + "\n"
