@@ -41,6 +41,11 @@ def test_the_seed_best_on_validation_is_reported_on_test_beside_the_mean():
     md = selection_markdown(list(rows.values()))
     assert "| RetrieveFruit | prism | 0: 0.40, 1: 0.60, 2: 0.60 | 1 | 0.40 (8/20) | 0.52 |" in md
     assert "| **mean** | | | | **0.38** | 0.38 |" in md  # (0.40 + 0.35) / 2 and (0.52 + 0.25) / 2
+    # with a second policy each gets its own mean row
+    base = [_cell("RetrieveFruit", 0, test=2, val=3, policy="prism-nomem"),
+            _cell("RetrieveFruit", 1, test=4, val=1, policy="prism-nomem")]
+    md = selection_markdown(select_training_seeds(cells + base))
+    assert "| **mean** | prism | | | **0.38** | 0.38 |" in md and "| **mean** | prism-nomem | | | **0.10** | 0.15 |" in md
 
 
 def test_merged_grids_are_selected_from_their_cells(tmp_path):

@@ -63,7 +63,11 @@ def selection_markdown(rows: list[dict]) -> str:
         by_seed = ", ".join(f"{s}: {v:.2f}" for s, v in r["validation_success_by_seed"].items())
         lines.append(f"| {r['task']} | {r['policy']} | {by_seed} | {r['chosen_seed']} | {r['test_success']:.2f} "
                      f"({r['test_successes']}/{r['test_trials']}) | {r['mean_test_success_over_seeds']:.2f} |")
-    n = len(rows)
-    lines.append(f"| **mean** | | | | **{sum(r['test_success'] for r in rows) / n:.2f}** | "
-                 f"{sum(r['mean_test_success_over_seeds'] for r in rows) / n:.2f} |")
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    for policy in policies:  # one mean row per policy: a memory policy and its baseline are not averaged together
+        mine = [r for r in rows if r["policy"] == policy]
+        n = len(mine)
+        label = f" {policy} " if len(policies) > 1 else " "
+        lines.append(f"| **mean** |{label}| | | **{sum(r['test_success'] for r in mine) / n:.2f}** | "
+                     f"{sum(r['mean_test_success_over_seeds'] for r in mine) / n:.2f} |")
     return "\n".join(lines) + "\n"
