@@ -186,6 +186,20 @@ def test_ensemble_resets_every_member_and_cuts_chunks_to_the_shortest():
     assert long.calls == short.calls == 1 and after[0, :, 0].tolist() == [0, 1]
 
 
+def test_members_with_one_adapter_share_one_encoding_per_call():
+    calls = []
+
+    def counting(obs_list):
+        calls.append(1)
+        return adapter(obs_list)
+
+    members = [OffsetChunks(0.0), OffsetChunks(2.0)]
+    out = _act(EnsembleAgent([(m, counting) for m in members], memory_stride=2), 2)
+    assert len(calls) == 2  # one encoding per call, not one per member
+    np.testing.assert_allclose(out[1][0, :, 0], [11.0, 12.0])
+    assert all(m.seen_prev[1][0, 0].item() == pytest.approx(1.0) for m in members)
+
+
 def test_ensemble_refuses_bad_members():
     with pytest.raises(ValueError, match="at least 2"):
         EnsembleAgent([(ScriptedChunks(), adapter)])

@@ -127,8 +127,8 @@ def ensemble_name(ckpts: list[Checkpoint]) -> str:
 def evaluate_checkpoint(ckpt: Checkpoint | list[Checkpoint], cfg: RolloutConfig, device: str = "cpu",
                         progress: bool = True, threads: int = 1, temporal_ensemble: float | None = None,
                         ensemble_reduce: str = "mean") -> RolloutResult:
-    """Closed-loop rollouts of a checkpoint, or of several acting as one ensemble (their chunks combined
-    by ``ensemble_reduce``). The thread count is fixed because closed loops amplify float-level
+    """Closed-loop rollouts of a checkpoint, or of several acting as one ensemble (checked to fit together,
+    their chunks combined by ``ensemble_reduce``). The thread count is fixed because closed loops amplify float-level
     differences: the same seeds then give the same trials on the same machine."""
     import torch
 
@@ -214,8 +214,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = RolloutConfig(task=t, variant=args.variant, trials=args.trials, seeds=tuple(args.seeds),
                             num_envs=args.num_envs, video_trials=args.videos, retries=args.retries,
                             camera_size=args.camera_size)
-        results.append(evaluate_checkpoint(ckpts if ensemble else ckpts[0], cfg, args.device,
-                                           temporal_ensemble=args.temporal_ensemble, ensemble_reduce=args.ensemble))
+        results.append(evaluate_checkpoint(ckpts, cfg, args.device, temporal_ensemble=args.temporal_ensemble,
+                                           ensemble_reduce=args.ensemble))
     extra = {"temporal_ensemble": args.temporal_ensemble}
     if ensemble:
         extra |= {"ensemble": [str(c.path) for c in ckpts], "ensemble_reduce": args.ensemble}

@@ -184,7 +184,7 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
     """Closed-loop evaluation of a trained policy, or of several policy folders acting as one ensemble
     (their chunks combined by ``ensemble_reduce``); a finished evaluation with the same settings is
     read back instead of rerun. Returns (RolloutResult.to_dict(), seconds)."""
-    from .evaluate import Checkpoint, check_ensemble, evaluate_checkpoint, write_report
+    from .evaluate import Checkpoint, evaluate_checkpoint, write_report
     from .evaluation.runner import RolloutConfig
 
     ensemble = isinstance(policy_dir, (list, tuple))
@@ -205,12 +205,10 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
     for ckpt in ckpts:
         ckpt.check_task(task)
         ckpt.check_layout(task, variant, 128)
-    if ensemble:
-        check_ensemble(ckpts)
     cfg = RolloutConfig(task=task, variant=variant, trials=trials, seeds=eval_seeds, num_envs=num_envs,
                         video_trials=videos)
-    rollout = evaluate_checkpoint(ckpts if ensemble else ckpts[0], cfg, temporal_ensemble=temporal_ensemble,
-                                  ensemble_reduce=ensemble_reduce)
+    # several checkpoints are checked to fit together there
+    rollout = evaluate_checkpoint(ckpts, cfg, temporal_ensemble=temporal_ensemble, ensemble_reduce=ensemble_reduce)
     label = ", ".join(settings["checkpoint"]) if ensemble else settings["checkpoint"]
     write_report([rollout], eval_dir, result_file, policy, label, ckpts[0].memory_stride, extra={"settings": settings})
     return rollout.to_dict(), time.perf_counter() - t0

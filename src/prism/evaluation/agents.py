@@ -65,15 +65,17 @@ class PolicyAgent:
         self._pending = []
         self.gate_trace = []
 
-    def _predict(self, policy, adapter, obs: Sequence[dict]) -> torch.Tensor:
+    def _inputs(self, adapter, obs: Sequence[dict]) -> dict:
+        return {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in adapter(obs).items()}
+
+    def _predict(self, policy, inputs: dict) -> torch.Tensor:
         """One policy's (num_envs, chunk_size, action_dim) chunk, fed the action executed last."""
-        inputs = {k: (v.to(self.device) if isinstance(v, torch.Tensor) else v) for k, v in adapter(obs).items()}
         if self._prev is not None:
-            inputs["action"] = self._prev
+            inputs = {**inputs, "action": self._prev}
         return policy.select_action(inputs)
 
     def _chunk(self, obs: Sequence[dict]) -> torch.Tensor:
-        chunk = self._predict(self.policy, self.adapter, obs)
+        chunk = self._predict(self.policy, self._inputs(self.adapter, obs))
         gate = mean_gate(self.policy)
         if gate is not None:
             self.gate_trace.append(gate.cpu().numpy())
@@ -125,7 +127,14 @@ class EnsembleAgent(PolicyAgent):
             policy.reset(num_envs)
 
     def _chunk(self, obs: Sequence[dict]) -> torch.Tensor:
-        chunks = [self._predict(p, a, obs) for p, a in self.members]
+        encoded: list[tuple[Any, dict]] = []  # members with equal adapters share one encoding of the observations
+        chunks = []
+        for policy, adapter in self.members:
+            inputs = next((x for a, x in encoded if a == adapter), None)
+            if inputs is None:
+                inputs = self._inputs(adapter, obs)
+                encoded.append((adapter, inputs))
+            chunks.append(self._predict(policy, inputs))
         if len({c.shape[-1] for c in chunks}) > 1:
             raise ValueError(f"ensemble members predict different action sizes {[c.shape[-1] for c in chunks]}")
         horizon = min(c.shape[1] for c in chunks)
