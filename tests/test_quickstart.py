@@ -161,6 +161,9 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
     assert grid["ensemble"] == "mean" and len(ens) == 1 and ens[0]["seeds"] == [0, 1] and ens[0]["trials"] == 1
     assert ens[0]["checkpoints"] == [c["checkpoint"] for c in grid["cells"]]
     assert ens[0]["validation"]["seeds"] == [5] and ens[0]["validation"]["trials"] == 1
+    # beside it, the seed the selection chose: the fair single-policy alternative
+    assert ens[0]["chosen_member"]["seed"] == row["chosen_seed"]
+    assert ens[0]["chosen_member"]["success"] == row["test_success"]
     saved = json.loads((chosen / "ensembles" / "CookMeat-lite-prism-seeds0-1-mean" / "eval.json").read_text())
     assert saved["settings"]["checkpoint"] == ens[0]["checkpoints"] and saved["settings"]["ensemble_reduce"] == "mean"
     assert (chosen / "ensembles" / "CookMeat-lite-prism-seeds0-1-mean-select" / "eval.json").exists()

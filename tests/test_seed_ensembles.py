@@ -45,9 +45,15 @@ def test_groups_need_two_seeds_and_rows_sit_beside_their_members():
     assert row["mean_member_success"] == pytest.approx(28 / 60, abs=1e-4) and row["best_member_success"] == 0.65
     assert row["validation"] == {"seeds": [1], "success": 0.75, "successes": 15, "trials": 20, "reached_decision": 19,
                                  "mean_member_success": pytest.approx(31 / 60, abs=1e-4)}
+    # the seed --select-on would choose: the best validation success (seed 2: 12 of 20)
+    assert row["chosen_member"] == {"seed": 2, "success": 0.5, "successes": 10, "trials": 20}
     md = ensemble_markdown([row])
-    assert "| RetrieveFruit | prism | 0, 1, 2 | 0.80 (16/20) | 0.47 | 0.65 | 0.75 (15/20) | 0.52 |" in md
-    assert "| **mean** | | | **0.80** | 0.47 | 0.65 | 0.75 | 0.52 |" in md
+    assert "| RetrieveFruit | prism | 0, 1, 2 | 0.80 (16/20) | 0.50 (seed 2) | 0.47 | 0.65 | 0.75 (15/20) | 0.52 |" in md
+    assert "| **mean** | | | **0.80** | 0.50 | 0.47 | 0.65 | 0.75 | 0.52 |" in md
+    # a row recorded before the chosen member was: a dash, and no mean over a partial column
+    old = {k: v for k, v in row.items() if k != "chosen_member"}
+    md = ensemble_markdown([row, old | {"task": "RetrieveOil"}])
+    assert "| RetrieveOil | prism | 0, 1, 2 | 0.80 (16/20) | – | 0.47 |" in md and "| **mean** | | | **0.80** | – |" in md
     plain = ensemble_markdown([ensemble_row("RetrieveFruit", "prism", mine, "median", _result(12))])
     assert "validation" not in plain and "| RetrieveFruit | prism | 0, 1, 2 | 0.60 (12/20) | 0.47 | 0.65 |" in plain
     # a second policy gets its own mean row, not one average over both

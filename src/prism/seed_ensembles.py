@@ -16,6 +16,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .evaluation.agents import ENSEMBLE_REDUCTIONS
+from .seed_selection import validation_rank
 
 
 def check_ensemble_choice(ensemble: str | None, train_seeds) -> None:
@@ -52,7 +53,9 @@ def _summary(result: dict) -> dict:
 
 def ensemble_row(task: str, policy: str, cells: list[dict], reduce: str, result: dict,
                  validation: dict | None = None) -> dict:
-    """One ensemble's test result beside its members' mean and best test success."""
+    """One ensemble's test result beside its members' mean and best test success and, when every
+    member has validation results, the test success of the member ``--select-on`` would choose
+    (the fair alternative: one training's cost at deployment, chosen without the test seeds)."""
     row = {"task": task, "policy": policy, "reduce": reduce, "seeds": [c["seed"] for c in cells],
            "checkpoints": [c["checkpoint"] for c in cells], **_summary(result),
            "milestones": result.get("milestones", {}),
@@ -63,7 +66,16 @@ def ensemble_row(task: str, policy: str, cells: list[dict], reduce: str, result:
         members = [c["validation"]["success"] for c in cells if c.get("validation")]
         if len(members) == len(cells):
             row["validation"]["mean_member_success"] = round(sum(members) / len(members), 4)
+    if all(c.get("validation") for c in cells):
+        chosen = min(cells, key=validation_rank)
+        row["chosen_member"] = {"seed": chosen["seed"], "success": chosen["success"],
+                                "successes": chosen["successes"], "trials": chosen["trials"]}
     return row
+
+
+def _chosen(row: dict) -> str:
+    c = row.get("chosen_member")  # absent in rows written before it was recorded
+    return f"{c['success']:.2f} (seed {c['seed']})" if c else "–"
 
 
 def ensemble_markdown(rows: list[dict]) -> str:
@@ -71,13 +83,16 @@ def ensemble_markdown(rows: list[dict]) -> str:
         return ""
     val = all("validation" in r for r in rows)
     mixed = len({r["reduce"] for r in rows}) > 1  # merged grids may combine their seeds differently
-    head = "| task | policy | training seeds | ensemble, test | mean seed, test | best seed, test (picked on test) |"
+    head = "| task | policy | training seeds | ensemble, test |"
+    head += " seed chosen on validation, test |" if val else ""
+    head += " mean seed, test | best seed, test (picked on test) |"
     head += " ensemble, validation | mean seed, validation |" if val else ""
-    lines = [head, "|---" * (8 if val else 6) + "|"]
+    lines = [head, "|---" * (9 if val else 6) + "|"]
     for r in rows:
         seeds = ", ".join(map(str, r["seeds"])) + (f" ({r['reduce']})" if mixed else "")
-        line = (f"| {r['task']} | {r['policy']} | {seeds} | {r['success']:.2f} "
-                f"({r['successes']}/{r['trials']}) | {r['mean_member_success']:.2f} | {r['best_member_success']:.2f} |")
+        line = f"| {r['task']} | {r['policy']} | {seeds} | {r['success']:.2f} ({r['successes']}/{r['trials']}) |"
+        line += f" {_chosen(r)} |" if val else ""
+        line += f" {r['mean_member_success']:.2f} | {r['best_member_success']:.2f} |"
         if val:
             v = r["validation"]
             mean = v.get("mean_member_success")
@@ -89,9 +104,12 @@ def ensemble_markdown(rows: list[dict]) -> str:
         mine = [r for r in rows if r["policy"] == policy]
         n = len(mine)
         label = f" {policy} " if len(policies) > 1 else " "
-        tail = (f"| **mean** |{label}| | **{sum(r['success'] for r in mine) / n:.2f}** | "
-                f"{sum(r['mean_member_success'] for r in mine) / n:.2f} | "
-                f"{sum(r['best_member_success'] for r in mine) / n:.2f} |")
+        tail = f"| **mean** |{label}| | **{sum(r['success'] for r in mine) / n:.2f}** |"
+        if val:
+            chosen = [r["chosen_member"]["success"] for r in mine if r.get("chosen_member")]
+            tail += f" {sum(chosen) / n:.2f} |" if len(chosen) == n else " – |"
+        tail += (f" {sum(r['mean_member_success'] for r in mine) / n:.2f} |"
+                 f" {sum(r['best_member_success'] for r in mine) / n:.2f} |")
         if val:
             means = [r["validation"].get("mean_member_success") for r in mine]
             tail += f" {sum(r['validation']['success'] for r in mine) / n:.2f} | " + \

@@ -28,7 +28,7 @@ def check_selection(select_on: list[int] | tuple[int, ...], eval_seeds, train_se
                          "give two or more")
 
 
-def _rank(cell: dict) -> tuple:
+def validation_rank(cell: dict) -> tuple:
     """Best first: validation success, then trials that reached the decision, then the lower seed."""
     v = cell["validation"]
     return (-v["success"], -(v.get("reached_decision") or 0), cell["seed"])
@@ -43,7 +43,7 @@ def select_training_seeds(cells: list[dict]) -> list[dict]:
             groups.setdefault((c["task"], c["policy"]), []).append(c)
     rows = []
     for (task, policy), mine in groups.items():
-        chosen = min(mine, key=_rank)
+        chosen = min(mine, key=validation_rank)
         rows.append({
             "task": task, "policy": policy, "validation_seeds": chosen["validation"]["seeds"],
             "validation_success_by_seed": {str(c["seed"]): c["validation"]["success"] for c in mine},
