@@ -232,3 +232,21 @@ def test_validation_loss_study_scores_every_kept_checkpoint_on_another_file(tmp_
     assert picked["lowest_held_out_loss_picks"]["steps"] == 2000
     assert picked["lowest_training_loss_picks"]["steps"] == 4000
     assert [r["steps"] for r in picked["runs"]] == [2000, 4000, 1000] and picked["mean_success"] == 0.4
+
+
+def test_validation_reads_with_the_configured_loader_workers_and_gets_the_same_numbers(tmp_path, demos, monkeypatch):
+    import prism.train as train_module
+    from prism.training.validation import validation_metrics
+
+    seen = []
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("num_workers"))
+        return validation_metrics(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "validation_metrics", spy)
+    trainer = Trainer(_with(_config(tmp_path, demos), data={"num_workers": 1}))
+    with_worker = trainer.validate()
+    assert seen == [1]
+    monkeypatch.setattr(trainer.cfg.data, "num_workers", 0)
+    assert trainer.validate() == pytest.approx(with_worker, rel=1e-6) and seen == [1, 0]

@@ -606,7 +606,8 @@ class Trainer:
         """Mean metrics of the deployed weights on the held-out demos (every rank), as ``val_<name>``."""
         with self.deployed_weights() as policy:
             sums, steps = validation_metrics(policy, self.val_dataset, self.sampler.micro_batch, self.device,
-                                             self.autocast, self.dist.rank, self.dist.world_size)
+                                             self.autocast, self.dist.rank, self.dist.world_size,
+                                             num_workers=self.cfg.data.num_workers)
         keys = sorted(sums)
         values = all_reduce_sum(self.dist, [sums[k] for k in keys] + [float(steps)], self.device)
         return {f"val_{k}": v / max(values[-1], 1.0) for k, v in zip(keys, values[:-1])}
