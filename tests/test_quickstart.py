@@ -96,6 +96,19 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
     with pytest.raises(ValueError, match="exceeds the training windows"):
         main(["experiment", "scaling", "--task", "CookMeat", "--n", "16", "--episodes", "2", "--trials", "1",
               "--encoder", "patch4", "--perturb", "0.1", "--out", str(out), *toy])
+    # --ensemble: per memory n, the training seeds' policies acting as one (seed 0 resumed, seed 1 trained)
+    ensemble = ["experiment", "scaling", "--task", "CookMeat", "--n", "1", "--episodes", "2", "--trials", "1",
+                "--encoder", "patch4", "--perturb", "0.1", "--ensemble", "mean", "--out", str(out), *toy]
+    with pytest.raises(ValueError, match="give two or more"):
+        main(ensemble)
+    assert main([*ensemble, "--seeds", "0", "1"]) == 0
+    data = json.loads((out / "results.json").read_text())
+    assert [(c["n"], c["seed"]) for c in data["cells"]] == [(1, 0), (1, 1)] and data["ensemble"] == "mean"
+    assert [(r["n"], r["seeds"], r["trials"]) for r in data["ensembles"]] == [(1, [0, 1], 1)]
+    assert data["ensembles"][0]["checkpoints"] == [c["checkpoint"] for c in data["cells"]]
+    saved = json.loads((out / "ensembles" / "CookMeat-lite-prism-n1-seeds0-1-mean" / "eval.json").read_text())
+    assert saved["settings"]["checkpoint"] == data["ensembles"][0]["checkpoints"]
+    assert data["markdown"].splitlines()[2].startswith("| 1 | ")
 
     # --data-from: a second experiment trains on the first one's demonstrations, untouched
     demo_file = out / "data" / "CookMeat-lite-perturb0.1.hdf5"

@@ -223,27 +223,32 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
 
 def evaluate_seed_ensembles(cells: list[dict], out: Path, reduce: str, *, variant: str, trials: int,
                             eval_seeds: tuple[int, ...], select_on: tuple[int, ...] = (), num_envs: int = 2,
-                            temporal_ensemble: float | None = None, checkpoint: str = "final") -> list[dict]:
-    """Per task and policy with two or more training seeds: their policies evaluated as one ensemble on
-    the test seeds (and the validation seeds where given), each evaluation resumable."""
+                            temporal_ensemble: float | None = None, checkpoint: str = "final",
+                            per_memory: bool = False, videos: int = 1) -> list[dict]:
+    """Per task and policy (and memory budget n, ``per_memory``) with two or more training seeds: their
+    policies evaluated as one ensemble on the test seeds (and the validation seeds where given), each
+    evaluation resumable."""
     from .pipeline import evaluate_policy
     from .seed_ensembles import ensemble_folder, ensemble_groups, ensemble_row
 
     execution = _eval_folder(temporal_ensemble, checkpoint)[len("eval"):]  # e.g. "-bestval", as runs' folders
     rows = []
-    for (task, policy), mine in ensemble_groups(cells).items():
+    for key, mine in ensemble_groups(cells, ("task", "policy", "n") if per_memory else ("task", "policy")).items():
+        task, policy = key[:2]
+        label = f"{policy}-n{key[2]}" if per_memory else policy  # the folder and file names
         dirs, seeds = [Path(c["checkpoint"]) for c in mine], [c["seed"] for c in mine]
-        name = f"{policy}-ensemble{len(mine)}"
+        name = f"{label}-ensemble{len(mine)}"
         kw = dict(trials=trials, num_envs=num_envs, temporal_ensemble=temporal_ensemble, ensemble_reduce=reduce)
-        folder = ensemble_folder(out, task, variant, policy, seeds, reduce, execution=execution)
-        result, _ = evaluate_policy(name, task, variant, dirs, folder, eval_seeds=eval_seeds, videos=1, **kw)
+        folder = ensemble_folder(out, task, variant, label, seeds, reduce, execution=execution)
+        result, _ = evaluate_policy(name, task, variant, dirs, folder, eval_seeds=eval_seeds, videos=videos, **kw)
         validation = None
         if select_on:
             validation, _ = evaluate_policy(name, task, variant, dirs,
-                                            ensemble_folder(out, task, variant, policy, seeds, reduce, True, execution),
+                                            ensemble_folder(out, task, variant, label, seeds, reduce, True, execution),
                                             eval_seeds=tuple(select_on), videos=0, **kw)
             validation = {**validation, "seeds": list(select_on)}
-        rows.append(ensemble_row(task, policy, mine, reduce, result, validation))
+        row = ensemble_row(task, policy, mine, reduce, result, validation)
+        rows.append({**row, "n": key[2]} if per_memory else row)
         print(f"{task} {name} (seeds {seeds}): success {result['success']:.2f} ({result['successes']}/{result['trials']})")
     return rows
 
@@ -253,10 +258,12 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
                 num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
                 encoder_id: str = "patch4", train_processes: int = 2, perturb: float = 0.0,
                 temporal_ensemble: float | None = None, data_from: Path | None = None,
-                checkpoint: str = "final") -> dict:
+                checkpoint: str = "final", ensemble: str | None = None) -> dict:
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
+    from .seed_ensembles import check_ensemble_choice
 
+    check_ensemble_choice(ensemble, seeds)
     checked = check_training([policy], recipe, overrides, encoder_id)[0]
     check_checkpoint_choice(checkpoint, checked)
     window = checked.data.memory_steps
@@ -285,16 +292,31 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
                                {"n": n, **extra}))
         print(f"n={n} seed={seed}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
         write_json(out / "results.json", {"cells": cells})
+    ensembles = evaluate_seed_ensembles(cells, out, ensemble, variant=variant, trials=trials, eval_seeds=eval_seeds,
+                                        num_envs=num_envs, temporal_ensemble=temporal_ensemble,
+                                        checkpoint=checkpoint, per_memory=True, videos=0) if ensemble else []
     data = {"task": task, "variant": variant, "policy": policy, "cells": cells, "memory_steps": memory,
             "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "collect_perturb": perturb, "encoder_id": encoder_id, "temporal_ensemble": temporal_ensemble,
-            "checkpoint": checkpoint, "data_dir": str(data_dir)}
+            "checkpoint": checkpoint, "ensemble": ensemble, "ensembles": ensembles, "data_dir": str(data_dir)}
+    if ensembles:
+        data["markdown"] = scaling_ensemble_markdown(ensembles)
+        print(data["markdown"])
     write_json(out / "results.json", data)
-    plot_scaling(cells, out / "scaling.png", f"{policy} on {task}-{variant}")
+    plot_scaling(cells, out / "scaling.png", f"{policy} on {task}-{variant}", ensembles)
     return data
 
 
-def plot_scaling(cells: list[dict], path: Path, title: str) -> None:
+def scaling_ensemble_markdown(rows: list[dict]) -> str:
+    lines = ["| memory n | ensemble of the seeds | mean seed | best seed (picked on test) |", "|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: r["n"]):
+        lines.append(f"| {r['n']} | {r['success']:.2f} ({r['successes']}/{r['trials']}) | "
+                     f"{r['mean_member_success']:.2f} | {r['best_member_success']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_scaling(cells: list[dict], path: Path, title: str, ensembles: list[dict] = ()) -> None:
+    """Mean success over training seeds per n (bars: their spread), and the seeds' ensemble where run."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -308,7 +330,13 @@ def plot_scaling(cells: list[dict], path: Path, title: str) -> None:
         means.append(m)
         errs.append(math.sqrt(sum((x - m) ** 2 for x in s) / len(s)) if len(s) > 1 else 0.0)
     fig, ax = plt.subplots(figsize=(5, 3.2))
-    ax.errorbar(ns, means, yerr=errs, marker="o", capsize=3)
+    ax.errorbar(ns, means, yerr=errs, marker="o", capsize=3,
+                label=f"one seed (mean of {len(cells) // len(ns)})" if ensembles else None)
+    if ensembles:
+        rows = sorted(ensembles, key=lambda r: r["n"])
+        ax.plot([r["n"] for r in rows], [r["success"] for r in rows], marker="s", linestyle="--",
+                label=f"the seeds as one ({rows[0]['reduce']})")
+        ax.legend(fontsize=8)
     ax.set_xscale("log", base=2)
     ax.set_ylim(-0.05, 1.05)
     ax.set_xlabel("memory n (memory steps)")
@@ -371,6 +399,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--task", required=True)
     s.add_argument("--policy", default="prism")
     s.add_argument("--n", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32])
+    s.add_argument("--ensemble", choices=["mean", "median"],
+                   help="also evaluate, per memory n, the policies of all training seeds acting as one "
+                        "(prism eval A B C --ensemble) on --eval-seeds; a second curve in the plot (needs two or "
+                        "more --seeds)")
     m = sub.add_parser("merge", help="one table from several grids' results.json (a study split across machines)")
     m.add_argument("results", nargs="+", type=Path, help="results.json files written by prism experiment grid")
     m.add_argument("--out", type=Path, required=True, help="folder for the merged results.json and table.md")
@@ -395,6 +427,7 @@ def run(args: argparse.Namespace) -> int:
         run_grid(args.tasks, args.policies, args.seeds, args.out, parallel_tasks=args.parallel_tasks,
                  select_on=tuple(args.select_on), ensemble=args.ensemble, **common)
     else:
-        run_scaling(args.task, args.n, args.out, policy=args.policy, seeds=args.seeds, **common)
+        run_scaling(args.task, args.n, args.out, policy=args.policy, seeds=args.seeds, ensemble=args.ensemble,
+                    **common)
     print(f"wrote {args.out / 'results.json'}")
     return 0

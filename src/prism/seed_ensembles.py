@@ -4,7 +4,8 @@
 policies of every training seed together (``prism eval A B C --ensemble mean``: each streams its
 own memory, their chunks are combined at every call) on the grid's evaluation seeds, and on its
 ``--select-on`` validation seeds where given, and reports it beside the mean and the best single
-seed. It costs no training, only evaluation (each call runs every member).
+seed. ``prism experiment scaling --seeds 0 1 2 --ensemble mean`` does the same per memory budget n.
+It costs no training, only evaluation (each call runs every member).
 
 Each row of ``ensembles`` in a grid's results.json is self-contained (its members, its reduction),
 so ``prism experiment merge`` carries the rows over; they change no cell, so grids with and without
@@ -30,11 +31,12 @@ def check_ensemble_choice(ensemble: str | None, train_seeds) -> None:
                          f"{list(train_seeds)}: give two or more")
 
 
-def ensemble_groups(cells: list[dict]) -> dict[tuple[str, str], list[dict]]:
-    """(task, policy) -> its cells ordered by training seed, for every pair with two or more seeds."""
-    groups: dict[tuple[str, str], list[dict]] = {}
+def ensemble_groups(cells: list[dict], by: tuple[str, ...] = ("task", "policy")) -> dict[tuple, list[dict]]:
+    """(task, policy[, n ...]) -> its cells ordered by training seed, for every group with two or more
+    seeds. A memory-scaling study groups by memory budget too: ``by=("task", "policy", "n")``."""
+    groups: dict[tuple, list[dict]] = {}
     for c in cells:
-        groups.setdefault((c["task"], c["policy"]), []).append(c)
+        groups.setdefault(tuple(c[k] for k in by), []).append(c)
     return {k: sorted(v, key=lambda c: c["seed"]) for k, v in groups.items() if len(v) >= 2}
 
 
