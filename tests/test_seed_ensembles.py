@@ -98,3 +98,58 @@ def test_merged_grids_carry_their_ensembles_and_refuse_a_second_of_the_same_pair
     data = merge_grids([a, d, e], tmp_path / "merged3")
     assert len(data["cells"]) == 5 and [r["reduce"] for r in data["ensembles"]] == ["mean", "median"]
     assert "| CookMeat | prism | 0, 1 (median) | 0.30 (6/20) |" in (tmp_path / "merged3" / "table.md").read_text()
+
+
+def _load_summary_script():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "seed_ensembles_summary", Path(__file__).parents[1] / "benchmarks" / "seed_ensembles_summary.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _eval_json(path, task, k, milestones=None):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    trials = [{"seed": 0, "success": i < k, "steps": 10} for i in range(20)]
+    path.write_text(json.dumps({"tasks": {task: _result(k) | {"per_trial": trials, "gate_trace": [0.5],
+                                                             "milestones": milestones or {}}}}))
+
+
+def test_the_summary_script_reads_the_reproduce_commands_outputs(tmp_path):
+    """benchmarks/seed_ensembles_summary.py: the ensembles evaluated one by one (mean and median on
+    both seed sets) and the grids' rows, in one table; the reduction is chosen on validation only."""
+    summary = _load_summary_script()
+    out = tmp_path / "outputs"
+    cells = []
+    for task, tests, vals in (("RetrieveFruit", (13, 5, 10), (11, 8, 12)), ("RetrieveOil", (7, 3, 5), (9, 2, 2)),
+                              ("MicrowaveBreadsticks", (6, 4, 8), (5, 6, 9))):
+        cells += [_cell(task, s, t, v) for s, (t, v) in enumerate(zip(tests, vals))]
+        for reduce, test, val in (("mean", 15, 16), ("median", 18, 10)):  # the median wins on test only
+            _eval_json(out / "ens" / f"{task}-{reduce}-seed0.json", task, test)
+            _eval_json(out / "ens" / f"{task}-{reduce}-seed1.json", task, val)
+    selection = tmp_path / "selection.json"
+    selection.write_text(json.dumps({"cells": cells}))
+    with pytest.raises(SystemExit, match="cook/results.json is missing"):
+        summary.main(["--outputs", str(out), "--selection", str(selection)])
+    for name, task, policy in (("cook", "CookMeat", "prism"), ("bowls", "RelocateBowls", "prism"),
+                               ("rest3", "WashAndReturnToContainer", "prism"),
+                               ("nomem", "RetrieveFruit", "prism-nomem")):
+        mine = [_cell(task, s, 4 + s, 6, policy=policy) for s in range(3)]
+        row = ensemble_row(task, policy, mine, "mean", _result(9), _result(7, seeds=[1]) | {"seeds": [1]})
+        _grid(tmp_path / "outputs", name, mine, [row]).write_text(json.dumps(
+            json.loads((out / name / "results.json").read_text()) | {"select_on": [1], "markdown": ""}))
+    assert summary.main(["--outputs", str(out), "--selection", str(selection), "--json", str(tmp_path / "s.json"),
+                         "--machine", "test"]) == 0
+    data = json.loads((tmp_path / "s.json").read_text())
+    assert data["reduction_choice"]["chosen"] == "mean"  # 16 of 20 on validation against 10
+    assert data["tasks_with_prism_ensembles"] == ["RetrieveFruit", "RetrieveOil", "MicrowaveBreadsticks", "CookMeat",
+                                                  "RelocateBowls", "WashAndReturnToContainer"]
+    md = data["markdown"]["prism"]
+    # RetrieveFruit: seed 2 has the best validation (12), its test is 10 of 20
+    assert "| RetrieveFruit | prism | 0, 1, 2 | 0.75 (15/20) | 0.50 (seed 2) | 0.47 | 0.65 | 0.80 (16/20) |" in md
+    assert "prism-nomem" not in md and "| RetrieveFruit | prism-nomem |" in data["markdown"]["memoryless"]
+    assert data["ensembles"][0]["checkpoints"][1] == "outputs/seeds/runs/RetrieveFruit-lite-prism-seed1/policy"
+    assert data["sanity_check"] is None  # the self-ensemble was not run here
