@@ -133,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--selection", type=Path, default=ROOT / "benchmarks/results/seed_selection_validation.json",
                     help="single-seed cells of the tasks evaluated one by one")
     ap.add_argument("--json", type=Path, help="write everything here")
+    ap.add_argument("--date", default=str(__import__("datetime").date.today()), help="when the runs ran (default: today)")
     ap.add_argument("--machine", default=_cpu(), help="where the runs ran, recorded in the JSON (default: this CPU)")
     args = ap.parse_args(argv)
 
@@ -149,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
                 "as one policy (prism eval A B C --ensemble; each member streams its own memory and is fed the "
                 "executed action; chunks combined elementwise at every call), 20 trials on validation seed 1 "
                 "and 20 on test seed 0 per task; the reduction chosen on validation seed 1",
-        "machine": args.machine,
+        "date": args.date, "machine": args.machine,
         "how": "docs/reproduce.md, 'the three training seeds acting as one'; this file: "
                "python benchmarks/seed_ensembles_summary.py --outputs outputs --json <this file>",
         "reduction_choice": choice,
