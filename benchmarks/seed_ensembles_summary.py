@@ -34,7 +34,8 @@ EVALUATED_TASKS = ("RetrieveFruit", "RetrieveOil", "MicrowaveBreadsticks")
 REDUCTIONS = ("mean", "median")
 # grids run with --ensemble mean, in the order of the README's tables
 GRIDS = {"cook": "CookMeat", "bowls": "RelocateBowls", "rest3": "WashAndReturnToContainer, "
-         "WashAndReturnToOriginalSpot, CookMeatAndVegetable", "nomem": "RetrieveFruit, memoryless baseline"}
+         "WashAndReturnToOriginalSpot, CookMeatAndVegetable", "nomem": "RetrieveFruit, memoryless baseline",
+         "nomem_oil": "RetrieveOil, memoryless baseline"}
 TEST_SEED, VALIDATION_SEED = 0, 1
 
 
