@@ -17,7 +17,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .evaluation.agents import ENSEMBLE_REDUCTIONS
-from .seed_selection import validation_rank
+from .seed_selection import rows_by_policy, validation_rank
 
 
 def check_ensemble_choice(ensemble: str | None, train_seeds) -> None:
@@ -63,12 +63,13 @@ def ensemble_row(task: str, policy: str, cells: list[dict], reduce: str, result:
            "milestones": result.get("milestones", {}),
            "mean_member_success": round(sum(c["success"] for c in cells) / len(cells), 4),
            "best_member_success": max(c["success"] for c in cells)}
+    validated = all(c.get("validation") for c in cells)
     if validation is not None:
         row["validation"] = {"seeds": validation["seeds"], **_summary(validation)}
-        members = [c["validation"]["success"] for c in cells if c.get("validation")]
-        if len(members) == len(cells):
-            row["validation"]["mean_member_success"] = round(sum(members) / len(members), 4)
-    if all(c.get("validation") for c in cells):
+        if validated:
+            row["validation"]["mean_member_success"] = round(
+                sum(c["validation"]["success"] for c in cells) / len(cells), 4)
+    if validated:
         chosen = min(cells, key=validation_rank)
         row["chosen_member"] = {"seed": chosen["seed"], "success": chosen["success"],
                                 "successes": chosen["successes"], "trials": chosen["trials"]}
@@ -101,11 +102,8 @@ def ensemble_markdown(rows: list[dict]) -> str:
             line += f" {v['success']:.2f} ({v['successes']}/{v['trials']}) | " + \
                     (f"{mean:.2f} |" if mean is not None else "– |")
         lines.append(line)
-    policies = list(dict.fromkeys(r["policy"] for r in rows))
-    for policy in policies:  # one mean row per policy: a memory policy and its baseline are not averaged together
-        mine = [r for r in rows if r["policy"] == policy]
+    for label, mine in rows_by_policy(rows):
         n = len(mine)
-        label = f" {policy} " if len(policies) > 1 else " "
         tail = f"| **mean** |{label}| | **{sum(r['success'] for r in mine) / n:.2f}** |"
         if val:
             chosen = [r["chosen_member"]["success"] for r in mine if r.get("chosen_member")]

@@ -34,6 +34,13 @@ def validation_rank(cell: dict) -> tuple:
     return (-v["success"], -(v.get("reached_decision") or 0), cell["seed"])
 
 
+def rows_by_policy(rows: list[dict]) -> list[tuple[str, list[dict]]]:
+    """(label, that policy's rows) per policy, in order, for one mean row each: a memory policy and its
+    baseline are never averaged together; the label names the policy only when there are several."""
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    return [(f" {p} " if len(policies) > 1 else " ", [r for r in rows if r["policy"] == p]) for p in policies]
+
+
 def select_training_seeds(cells: list[dict]) -> list[dict]:
     """Per (task, policy) with validation results: every seed's validation success, the chosen
     seed, its test success and the mean test success over the seeds."""
@@ -63,11 +70,8 @@ def selection_markdown(rows: list[dict]) -> str:
         by_seed = ", ".join(f"{s}: {v:.2f}" for s, v in r["validation_success_by_seed"].items())
         lines.append(f"| {r['task']} | {r['policy']} | {by_seed} | {r['chosen_seed']} | {r['test_success']:.2f} "
                      f"({r['test_successes']}/{r['test_trials']}) | {r['mean_test_success_over_seeds']:.2f} |")
-    policies = list(dict.fromkeys(r["policy"] for r in rows))
-    for policy in policies:  # one mean row per policy: a memory policy and its baseline are not averaged together
-        mine = [r for r in rows if r["policy"] == policy]
+    for label, mine in rows_by_policy(rows):
         n = len(mine)
-        label = f" {policy} " if len(policies) > 1 else " "
         lines.append(f"| **mean** |{label}| | | **{sum(r['test_success'] for r in mine) / n:.2f}** | "
                      f"{sum(r['mean_test_success_over_seeds'] for r in mine) / n:.2f} |")
     return "\n".join(lines) + "\n"
