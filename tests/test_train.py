@@ -614,6 +614,7 @@ def _ddp_worker(rank: int, world: int, port: int, cfg_dict: dict, out_dir: str) 
         metrics, steps = trainer.compute_gradients(micro)
         grads = {n: p.grad.detach().clone() for n, p in trainer.policy.named_parameters()}
         torch.save({"grads": grads, "steps": steps}, os.path.join(out_dir, f"rank{rank}.pt"))
+        trainer.release_process_group()
     finally:
         dist.destroy_process_group()
 

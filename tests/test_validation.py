@@ -168,6 +168,8 @@ def _ddp_validate(rank: int, world: int, port: int, cfg_dict: dict, out_dir: str
     try:
         trainer = Trainer(RunConfig.from_dict(cfg_dict), dist_info=DistInfo(rank, world, 0, False))
         torch.save(trainer.validate(), os.path.join(out_dir, f"val{rank}.pt"))
+        trainer.release_process_group()
+        assert trainer.model is trainer.policy
     finally:
         dist.destroy_process_group()
 

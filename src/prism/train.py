@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import gc
 import importlib
 import json
 import math
@@ -624,6 +625,16 @@ class Trainer:
             barrier(self.dist)
         return val
 
+    def release_process_group(self) -> None:
+        """Drop the DDP wrapper before the process group is destroyed.
+
+        Its reducer holds the group: left alive, gloo's threads are torn down in interpreter
+        finalisation instead, where they abort the process ("terminate called without an active
+        exception", SIGABRT) in about one two-rank run in four."""
+        if self.model is not self.policy:
+            self.model = self.policy
+            gc.collect()  # the wrapper sits in reference cycles; free it (and the group's last user) now
+
     # ------------------------------------------------------------------ the policy folders --
     def _save_final(self, policy_dir: Path) -> None:
         self._save_policy(policy_dir, validation=self.state.extra.get("last_val"))
@@ -757,6 +768,7 @@ def train(run_config: RunConfig, *, dataset=None, resume: bool = True, overwrite
     try:
         return trainer.fit(resume=resume, overwrite=overwrite)
     finally:
+        trainer.release_process_group()
         shutdown(trainer.dist)
 
 
@@ -774,9 +786,9 @@ def run(args: argparse.Namespace) -> int:
     code = _run(args)
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
         # A torchrun rank ends here, its process group destroyed and every file written and closed.
-        # Skipping interpreter finalisation avoids a rare abort in it ("terminate called without an
-        # active exception", SIGABRT with no Python frame): C++ threads of torch.distributed torn
-        # down during static destruction, which failed about 1 in 15 two-rank test runs.
+        # train() frees the DDP wrapper before destroying the group (Trainer.release_process_group);
+        # skipping interpreter finalisation as well keeps any other torch.distributed C++ thread from
+        # being torn down during static destruction, where it aborts the process with SIGABRT.
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
