@@ -35,7 +35,8 @@ REDUCTIONS = ("mean", "median")
 # grids run with --ensemble mean, in the order of the README's tables
 GRIDS = {"cook": "CookMeat", "bowls": "RelocateBowls", "rest3": "WashAndReturnToContainer, "
          "WashAndReturnToOriginalSpot, CookMeatAndVegetable", "nomem": "RetrieveFruit, memoryless baseline",
-         "nomem_oil": "RetrieveOil, memoryless baseline"}
+         "nomem_oil": "RetrieveOil, memoryless baseline",
+         "nomem3": "MicrowaveBreadsticks, WashAndReturnToContainer, WashAndReturnToOriginalSpot, memoryless baseline"}
 TEST_SEED, VALIDATION_SEED = 0, 1
 
 
@@ -113,6 +114,30 @@ def self_check(outputs: Path) -> dict | None:
             "identical_trials": same["per_trial"] == alone["per_trial"] and same["gate_trace"] == alone["gate_trace"]}
 
 
+def margin_markdown(prism: list[dict], memoryless: list[dict]) -> str:
+    """Memory's margin on test, per task with both ensembles: ensemble against ensemble, and one
+    seed on average against one seed on average (the same three trainings per policy)."""
+    base = {r["task"]: r for r in memoryless}
+    both = [r for r in prism if r["task"] in base]
+    if not both:
+        return ""
+    lines = ["| task | PRISM ensemble | memoryless ensemble | **margin, ensembles** | PRISM mean seed "
+             "| memoryless mean seed | margin, one seed |", "|---" * 7 + "|"]
+    sums = [0.0] * 6
+    for r in both:
+        b = base[r["task"]]
+        vals = [r["success"], b["success"], r["success"] - b["success"], r["mean_member_success"],
+                b["mean_member_success"], r["mean_member_success"] - b["mean_member_success"]]
+        sums = [a + v for a, v in zip(sums, vals)]
+        lines.append(f"| {r['task']} | {vals[0]:.2f} ({r['successes']}/{r['trials']}) | {vals[1]:.2f} "
+                     f"({b['successes']}/{b['trials']}) | **{vals[2]:+.2f}** | {vals[3]:.2f} | {vals[4]:.2f} "
+                     f"| {vals[5]:+.2f} |")
+    m = [v / len(both) for v in sums]
+    lines.append(f"| **mean over {len(both)} tasks** | {m[0]:.2f} | {m[1]:.2f} | **{m[2]:+.2f}** | {m[3]:.2f} "
+                 f"| {m[4]:.2f} | {m[5]:+.2f} |")
+    return "\n".join(lines)
+
+
 def _cpu() -> str:
     import os
     import platform
@@ -143,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     more, grids = grid_rows(args.outputs)
     chosen = [r for r in rows if r["reduce"] == choice["chosen"]] + more
     prism = [r for r in chosen if r["policy"] == "prism"]
+    memoryless = [r for r in chosen if r["policy"] != "prism"]
     tasks = [r["task"] for r in prism]
     if len(set(tasks)) != len(tasks):
         raise SystemExit(f"two PRISM ensembles of one task: {tasks}")
@@ -159,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
         "ensembles": _relative(rows + more, args.outputs),
         "tasks_with_prism_ensembles": tasks,
         "markdown": {"prism": ensemble_markdown(prism),
-                     "memoryless": ensemble_markdown([r for r in chosen if r["policy"] != "prism"]),
+                     "memoryless": ensemble_markdown(memoryless),
+                     "memory_margin": margin_markdown(prism, memoryless),
                      **{f"evaluated_{red}": ensemble_markdown([r for r in rows if r["reduce"] == red])
                         for red in REDUCTIONS}},
         "grids": _relative(grids, args.outputs),
@@ -167,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"reduction chosen on validation seed {VALIDATION_SEED}: {choice}")
     print(out["markdown"]["prism"])
     print(out["markdown"]["memoryless"])
+    print(out["markdown"]["memory_margin"])
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=1) + "\n")
