@@ -36,7 +36,7 @@ REDUCTIONS = ("mean", "median")
 GRIDS = {"cook": "CookMeat", "bowls": "RelocateBowls", "rest3": "WashAndReturnToContainer, "
          "WashAndReturnToOriginalSpot, CookMeatAndVegetable", "nomem": "RetrieveFruit, memoryless baseline",
          "nomem_oil": "RetrieveOil, memoryless baseline",
-         "nomem3": "MicrowaveBreadsticks, WashAndReturnToContainer, WashAndReturnToOriginalSpot, memoryless baseline"}
+         "nomem3": "MicrowaveBreadsticks, WashAndReturnToContainer, memoryless baseline"}
 TEST_SEED, VALIDATION_SEED = 0, 1
 
 
