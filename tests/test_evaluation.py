@@ -290,3 +290,61 @@ def test_scripted_expert_through_the_evaluator_reaches_expert_success(monkeypatc
     assert all(t.milestones["off_on_time"] for t in res.trials)
     md = markdown_table([{"policy": "expert", **d}])
     assert "| expert | CookMeat | burner_on 3/3, wrong_burner_on 0/3, burner_off 3/3, off_early 0/3," in md
+
+
+class WaveCountingAgent(PolicyAgent):
+    """The memoryless cue policy (it succeeds on some seeds only), counting waves (one reset each),
+    with a gate value that tells the waves apart; ``stop_at_wave``: interrupted as that wave starts."""
+
+    def __init__(self, stop_at_wave=None):
+        super().__init__(CueMemoryPolicy(False), adapter)
+        self.waves, self.stop_at_wave = [], stop_at_wave
+
+    def reset(self, n):
+        self.waves.append(n)
+        if len(self.waves) == self.stop_at_wave:
+            raise KeyboardInterrupt
+        super().reset(n)
+
+    def act(self, obs, infos):
+        actions = super().act(obs, infos)
+        self.gate_trace.append(np.full(len(obs), 0.1 * len(self.waves)))
+        return actions
+
+
+def _journal(tmp_path, **identity):
+    from prism.evaluation.journal import TrialJournal
+
+    return TrialJournal(tmp_path / "trials.jsonl", {"checkpoint": "cue", "trials": 6, **identity})
+
+
+def test_an_interrupted_evaluation_resumes_from_its_finished_trials(tmp_path):
+    c = cfg(trials=6, num_envs=2)  # three waves of two trials
+    whole = run_rollouts(WaveCountingAgent(), c, progress=False).to_dict()
+    assert 0 < whole["successes"] < 6 and whole["gate_trace"][0] == pytest.approx(0.1)
+    with pytest.raises(KeyboardInterrupt):
+        run_rollouts(WaveCountingAgent(stop_at_wave=3), c, progress=False, journal=_journal(tmp_path))
+    agent = WaveCountingAgent()
+    resumed = run_rollouts(agent, c, progress=False, journal=_journal(tmp_path))
+    assert agent.waves == [2]  # only the unfinished wave ran again
+    assert resumed.to_dict() == whole  # the same trials, in order, and the first wave's gate trace
+    # a last line cut short by a kill: that trial runs again, the others are kept
+    path = tmp_path / "trials.jsonl"
+    path.write_text(path.read_text()[:-25])
+    agent = WaveCountingAgent()
+    assert run_rollouts(agent, c, progress=False, journal=_journal(tmp_path)).to_dict() == whole
+    assert agent.waves == [1] and path.read_text().count('"trial"') == 6
+    # another evaluation's journal is set aside, not mixed in
+    agent = WaveCountingAgent()
+    run_rollouts(agent, c, progress=False, journal=_journal(tmp_path, checkpoint="other"))
+    assert agent.waves == [2, 2, 2] and (tmp_path / "trials.jsonl.stale").exists()
+
+
+def test_a_trial_that_crashed_beyond_its_retries_runs_again_on_resume(tmp_path):
+    marker = tmp_path / "crashed"
+    c = cfg(trials=2, num_envs=2, retries=0, env_kwargs={"crash_seed": EVAL_SEED_BASE, "crash_marker": str(marker)})
+    first = run_rollouts(WaveCountingAgent(), c, progress=False, journal=_journal(tmp_path))
+    assert first.to_dict()["failed_trials"] == 1
+    agent = WaveCountingAgent()  # the marker is there: the env does not crash again
+    again = run_rollouts(agent, c, progress=False, journal=_journal(tmp_path)).to_dict()
+    assert agent.waves == [1] and again["failed_trials"] == 0 and again["trials"] == 2

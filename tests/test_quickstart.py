@@ -14,6 +14,30 @@ from safetensors.torch import load_file
 from prism.experiment import category_markdown, category_rows, task_markdown
 
 
+def _interrupted_eval_resumes(policy: str, json_path: Path) -> None:
+    """prism eval finds the trials an interrupted run of the same evaluation wrote down and runs none again."""
+    import pytest
+
+    import prism.evaluation.runner as runner
+    from prism.cli import main
+    from prism.evaluate import Checkpoint, evaluate_checkpoint, trial_journal
+    from prism.evaluation.runner import RolloutConfig
+
+    journal = trial_journal(json_path, "CookMeat")
+    cfg = RolloutConfig(task="CookMeat", trials=1, seeds=(0,), num_envs=1, video_trials=0, camera_size=128)
+    before = evaluate_checkpoint([Checkpoint.load(policy)], cfg, "cpu", progress=False, journal=journal)
+    assert journal.exists()  # what a run killed before its report leaves behind
+    wave = runner._run_wave
+    runner._run_wave = lambda *a, **k: pytest.fail("a finished trial ran again")
+    try:
+        assert main(["eval", policy, "--task", "CookMeat", "--trials", "1", "--videos", "0", "--num-envs", "1",
+                     "--json", str(json_path)]) == 0
+    finally:
+        runner._run_wave = wave
+    assert json.loads(json_path.read_text())["tasks"]["CookMeat"]["per_trial"] == before.to_dict()["per_trial"]
+    assert not journal.exists()
+
+
 def test_quickstart_smoke_end_to_end(tmp_path):
     """collect -> feature cache -> train prism and prism-nomem -> closed-loop eval -> outputs."""
     from prism.cli import main
@@ -48,6 +72,8 @@ def test_quickstart_smoke_end_to_end(tmp_path):
     assert ens_result["policy"] == "mixed-ensemble2" and ens_result["ensemble"] == members
     assert ens_result["ensemble_reduce"] == "median" and ens_result["tasks"]["CookMeat"]["trials"] == 1
     assert main(["eval", members[0], str(tmp_path / "missing"), "--task", "CookMeat", "--json", str(ens)]) == 2
+    assert not list(out.rglob("*.trials.jsonl")) and not list(out.rglob("trials.jsonl"))  # reports written: gone
+    _interrupted_eval_resumes(members[0], tmp_path / "resumed.json")
     # a rerun resumes: demonstrations, cache, training and evaluation are all reused
     assert main(["quickstart", "--smoke", "--task", "CookMeat", "--out", str(out)]) == 0
     again = json.loads((out / "result.json").read_text())

@@ -126,15 +126,27 @@ def ensemble_name(ckpts: list[Checkpoint]) -> str:
 
 def evaluate_checkpoint(ckpt: Checkpoint | list[Checkpoint], cfg: RolloutConfig, device: str = "cpu",
                         progress: bool = True, threads: int = 1, temporal_ensemble: float | None = None,
-                        ensemble_reduce: str = "mean") -> RolloutResult:
+                        ensemble_reduce: str = "mean", journal: Path | None = None) -> RolloutResult:
     """Closed-loop rollouts of a checkpoint, or of several acting as one ensemble (checked to fit together,
     their chunks combined by ``ensemble_reduce``). The thread count is fixed because closed loops amplify float-level
-    differences: the same seeds then give the same trials on the same machine."""
+    differences: the same seeds then give the same trials on the same machine.
+
+    ``journal``: a file where finished trials are written down; a rerun of the same evaluation (same
+    checkpoint weights and settings) skips them (``prism.evaluation.journal``)."""
     import torch
+
+    from .evaluation.journal import TrialJournal, folder_fingerprint
 
     torch.set_num_threads(threads)
     ckpts = ckpt if isinstance(ckpt, list) else [ckpt]
     cfg = dataclasses.replace(cfg, env_kwargs={**ckpts[0].env_options(), **cfg.env_kwargs})
+    if journal is not None:
+        identity = {"checkpoints": [{"path": str(c.path), "sha256": folder_fingerprint(c.path)} for c in ckpts],
+                    "memory_stride": ckpts[0].memory_stride, "temporal_ensemble": temporal_ensemble,
+                    "ensemble_reduce": ensemble_reduce if len(ckpts) > 1 else None, "device": str(device),
+                    "threads": threads, **{k: v for k, v in dataclasses.asdict(cfg).items()
+                                           if k not in ("video_trials", "retries")}}
+        journal = TrialJournal(journal, identity)
     if len(ckpts) == 1:
         agent = PolicyAgent(ckpts[0].policy, ckpts[0].adapter, memory_stride=ckpts[0].memory_stride, device=device,
                             temporal_ensemble=temporal_ensemble)
@@ -142,7 +154,7 @@ def evaluate_checkpoint(ckpt: Checkpoint | list[Checkpoint], cfg: RolloutConfig,
         check_ensemble(ckpts)
         agent = EnsembleAgent([(c.policy, c.adapter) for c in ckpts], memory_stride=ckpts[0].memory_stride,
                               device=device, temporal_ensemble=temporal_ensemble, reduce=ensemble_reduce)
-    return run_rollouts(agent, cfg, progress=progress)
+    return run_rollouts(agent, cfg, progress=progress, journal=journal)
 
 
 def write_report(results: list[RolloutResult], out_dir: Path, json_path: Path, policy_name: str,
@@ -215,13 +227,20 @@ def run(args: argparse.Namespace) -> int:
                             num_envs=args.num_envs, video_trials=args.videos, retries=args.retries,
                             camera_size=args.camera_size)
         results.append(evaluate_checkpoint(ckpts, cfg, args.device, temporal_ensemble=args.temporal_ensemble,
-                                           ensemble_reduce=args.ensemble))
+                                           ensemble_reduce=args.ensemble, journal=trial_journal(args.json, t)))
     extra = {"temporal_ensemble": args.temporal_ensemble}
     if ensemble:
         extra |= {"ensemble": [str(c.path) for c in ckpts], "ensemble_reduce": args.ensemble}
     name = ensemble_name(ckpts) if ensemble else ckpts[0].policy.name
     data = write_report(results, out_dir, args.json, name, ", ".join(str(c.path) for c in ckpts),
                         ckpts[0].memory_stride, extra=extra)
+    for t in args.task:  # the report holds every trial now
+        trial_journal(args.json, t).unlink(missing_ok=True)
     print(data["markdown"])
     print(f"wrote {args.json}")
     return 0
+
+
+def trial_journal(json_path: Path, task: str) -> Path:
+    """Where ``prism eval --json PATH`` writes down finished trials until its report is written."""
+    return json_path.with_name(f"{json_path.stem}.{task}.trials.jsonl")

@@ -3,7 +3,8 @@
 Used by ``prism quickstart`` and ``prism experiment`` so both run exactly the same path.
 Every stage resumes: collection keeps finished episodes, the feature cache is reused while it
 matches the dataset and encoder, training resumes from its last checkpoint, and an
-evaluation whose result file exists (same checkpoint, task, trials and seeds) is not rerun.
+evaluation whose result file exists (same checkpoint, task, trials and seeds) is not rerun, and
+an interrupted one keeps the trials it finished.
 """
 
 from __future__ import annotations
@@ -183,7 +184,7 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
                     temporal_ensemble: float | None = None, ensemble_reduce: str = "mean") -> tuple[dict, float]:
     """Closed-loop evaluation of a trained policy, or of several policy folders acting as one ensemble
     (their chunks combined by ``ensemble_reduce``); a finished evaluation with the same settings is
-    read back instead of rerun. Returns (RolloutResult.to_dict(), seconds)."""
+    read back instead of rerun, an interrupted one runs only its unfinished trials. Returns (RolloutResult.to_dict(), seconds)."""
     from .evaluate import Checkpoint, evaluate_checkpoint, write_report
     from .evaluation.runner import RolloutConfig
 
@@ -208,7 +209,10 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
     cfg = RolloutConfig(task=task, variant=variant, trials=trials, seeds=eval_seeds, num_envs=num_envs,
                         video_trials=videos)
     # several checkpoints are checked to fit together there
-    rollout = evaluate_checkpoint(ckpts, cfg, temporal_ensemble=temporal_ensemble, ensemble_reduce=ensemble_reduce)
+    journal = eval_dir / "trials.jsonl"  # an interrupted evaluation resumes from its finished trials
+    rollout = evaluate_checkpoint(ckpts, cfg, temporal_ensemble=temporal_ensemble, ensemble_reduce=ensemble_reduce,
+                                  journal=journal)
     label = ", ".join(settings["checkpoint"]) if ensemble else settings["checkpoint"]
     write_report([rollout], eval_dir, result_file, policy, label, ckpts[0].memory_stride, extra={"settings": settings})
+    journal.unlink(missing_ok=True)
     return rollout.to_dict(), time.perf_counter() - t0

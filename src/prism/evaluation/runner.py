@@ -7,13 +7,16 @@ the env with seed ``EVAL_SEED_BASE + 10_000 * s + i`` (collection uses seeds bel
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from .agents import ExpertAgent, PolicyAgent
 from .workers import EnvCrash, EnvSpec, EnvWorker
+
+if TYPE_CHECKING:
+    from .journal import TrialJournal
 
 EVAL_SEED_BASE = 1_000_000
 
@@ -148,17 +151,25 @@ class _Pool:
 
 
 def run_rollouts(agent: PolicyAgent | ExpertAgent, cfg: RolloutConfig, progress: bool = True,
-                 pool: _Pool | None = None) -> RolloutResult:
-    """Run ``cfg.trials x len(cfg.seeds)`` closed-loop trials; returns per-trial outcomes."""
+                 pool: _Pool | None = None, journal: "TrialJournal | None" = None) -> RolloutResult:
+    """Run ``cfg.trials x len(cfg.seeds)`` closed-loop trials; returns per-trial outcomes.
+
+    ``journal`` (a ``prism.evaluation.journal.TrialJournal``): every finished trial is written down
+    there, and the trials it already holds are not run again, so an interrupted evaluation resumes.
+    The remaining trials run in the same waves as they would have (a journal records whole waves), so
+    on one machine a resumed evaluation gives the uninterrupted one's trials; its videos show the
+    first trials run in the last sitting."""
     kwargs = {"camera_size": cfg.camera_size, **cfg.env_kwargs}
     spec = EnvSpec(cfg.env_id, kwargs, expert=getattr(agent, "expert_kwargs", None))
+    seeds = cfg.trial_seeds()
+    done, gate_trace = journal.load() if journal is not None else ({}, [])
+    results: dict[int, TrialResult] = {s: t for s, t in done.items() if s in set(seeds)}
+    queue = [(seed, 1) for seed in seeds if seed not in results]
+    videos: list[list[np.ndarray]] = []
+    bar = tqdm(total=len(seeds), initial=len(results), desc=f"eval {cfg.task}-{cfg.variant}",
+               disable=not progress, leave=False)
     own_pool = pool is None
     pool = pool or _Pool(spec, cfg.num_envs)
-    queue = [(seed, 1) for seed in cfg.trial_seeds()]
-    results: dict[int, TrialResult] = {}
-    videos: list[list[np.ndarray]] = []
-    gate_trace: list[float] = []
-    bar = tqdm(total=len(queue), desc=f"eval {cfg.task}-{cfg.variant}", disable=not progress, leave=False)
     try:
         while queue:
             wave, queue = queue[: cfg.num_envs], queue[cfg.num_envs:]
@@ -169,16 +180,20 @@ def run_rollouts(agent: PolicyAgent | ExpertAgent, cfg: RolloutConfig, progress:
                     continue
                 res.attempts = attempt
                 results[seed] = res
+                if journal is not None:
+                    journal.add_trial(res)
                 bar.update(1)
                 if frames and len(videos) < cfg.video_trials:
                     videos.append(frames)
             if not gate_trace and outcome["gate_trace"]:
                 gate_trace = outcome["gate_trace"]
+                if journal is not None:
+                    journal.add_gate_trace(gate_trace)
     finally:
         bar.close()
         if own_pool:
             pool.close()
-    ordered = [results[s] for s in cfg.trial_seeds()]
+    ordered = [results[s] for s in seeds]
     return RolloutResult(cfg.task, cfg.variant, agent.kind, ordered, videos, gate_trace)
 
 
