@@ -55,7 +55,10 @@ class TrialJournal:
             if record is None:  # cut short by a kill: that trial runs again
                 break
             if "trial" in record:
-                t = TrialResult(**record["trial"])
+                try:
+                    t = TrialResult(**record["trial"])
+                except TypeError:  # written by another version of the evaluator: run it again
+                    break
                 if t.error is None:
                     trials[t.seed] = t
                     kept.append(record)
