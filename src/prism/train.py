@@ -626,14 +626,16 @@ class Trainer:
         return val
 
     def release_process_group(self) -> None:
-        """Drop the DDP wrapper before the process group is destroyed.
+        """Drop the DDP wrapper, then destroy the process group if this trainer created it.
 
-        Its reducer holds the group: left alive, gloo's threads are torn down in interpreter
+        The wrapper's reducer holds the group: left alive, gloo's threads are torn down in interpreter
         finalisation instead, where they abort the process ("terminate called without an active
-        exception", SIGABRT) in about one two-rank run in four."""
+        exception", SIGABRT) in about one two-rank run in four. A group made by the caller is the
+        caller's to destroy, after this."""
         if self.model is not self.policy:
             self.model = self.policy
             gc.collect()  # the wrapper sits in reference cycles; free it (and the group's last user) now
+        shutdown(self.dist)
 
     # ------------------------------------------------------------------ the policy folders --
     def _save_final(self, policy_dir: Path) -> None:
@@ -769,7 +771,6 @@ def train(run_config: RunConfig, *, dataset=None, resume: bool = True, overwrite
         return trainer.fit(resume=resume, overwrite=overwrite)
     finally:
         trainer.release_process_group()
-        shutdown(trainer.dist)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

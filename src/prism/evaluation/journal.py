@@ -18,7 +18,8 @@ from typing import Any
 from .runner import TrialResult
 
 
-def _plain(x: Any) -> Any:
+def _as_json(x: Any) -> Any:
+    """``x`` as it reads back from JSON (tuples as lists, other objects as strings): comparable to a header read back."""
     return json.loads(json.dumps(x, sort_keys=True, default=str))
 
 
@@ -33,7 +34,7 @@ def folder_fingerprint(folder: str | Path) -> str:
 class TrialJournal:
     def __init__(self, path: str | Path, identity: dict):
         self.path = Path(path)
-        self.identity = _plain(identity)
+        self.identity = _as_json(identity)
 
     def load(self) -> tuple[dict[int, TrialResult], list[float]]:
         """(trials finished earlier by this same evaluation, by env seed; its gate trace, or [])."""
@@ -70,13 +71,10 @@ class TrialJournal:
         return trials, gate_trace
 
     def add_trial(self, trial: TrialResult) -> None:
-        self._append({"trial": _plain(asdict(trial))})
+        self._append({"trial": _as_json(asdict(trial))})
 
     def add_gate_trace(self, trace: list[float]) -> None:
         self._append({"gate_trace": [float(g) for g in trace]})
-
-    def remove(self) -> None:
-        self.path.unlink(missing_ok=True)
 
     def _append(self, record: dict) -> None:
         with self.path.open("a") as f:

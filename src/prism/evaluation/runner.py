@@ -163,7 +163,7 @@ def run_rollouts(agent: PolicyAgent | ExpertAgent, cfg: RolloutConfig, progress:
     spec = EnvSpec(cfg.env_id, kwargs, expert=getattr(agent, "expert_kwargs", None))
     seeds = cfg.trial_seeds()
     done, gate_trace = journal.load() if journal is not None else ({}, [])
-    results: dict[int, TrialResult] = {s: t for s, t in done.items() if s in set(seeds)}
+    results: dict[int, TrialResult] = {s: done[s] for s in seeds if s in done}
     queue = [(seed, 1) for seed in seeds if seed not in results]
     videos: list[list[np.ndarray]] = []
     bar = tqdm(total=len(seeds), initial=len(results), desc=f"eval {cfg.task}-{cfg.variant}",
