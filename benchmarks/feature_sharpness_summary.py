@@ -1,0 +1,149 @@
+"""Sharper frozen features on all eight lite tasks: ``patch4x8`` against ``patch4`` (README).
+
+``patch4`` pools each quarter of a 128 x 128 camera image to 4 x 4 RGB (an 8 x 8 image per camera);
+``patch4x8`` pools it to 8 x 8 (a 16 x 16 image) at the same 4 tokens, so a step costs about the
+same. The question is whether the manipulation failures (RelocateBowls' first bowl,
+MicrowaveBreadsticks' door, RetrieveFruit's grasp) are the features' resolution.
+
+The ``patch4x8`` runs are one grid (``--seeds 0 --eval-seeds 1 0``, docs/reproduce.md); its trials
+are split back into validation seed 1 and test seed 0 from each run's ``eval/eval.json``. The
+``patch4`` numbers are the same recipe's three training seeds, read from the committed results of
+the seed studies (``seed_selection_validation.json`` for RetrieveFruit, RetrieveOil and
+MicrowaveBreadsticks, the grids in ``seed_ensembles_validation.json`` for the rest): training seed
+0 is the paired comparison (same data order, only the features differ), the three-seed mean says
+how far one seed moves.
+
+    python benchmarks/feature_sharpness_summary.py --grid outputs/px8 \\
+        --json benchmarks/results/patch4x8_lite8.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+TASKS = ("RetrieveFruit", "RetrieveOil", "MicrowaveBreadsticks", "CookMeat", "RelocateBowls",
+         "WashAndReturnToContainer", "WashAndReturnToOriginalSpot", "CookMeatAndVegetable")
+TEST_SEED, VALIDATION_SEED = 0, 1
+
+
+def trial_eval_seed(trial_seed: int) -> int:
+    """Trial i of evaluation seed s runs on scene 1_000_000 + 10_000 * s + i (docs/interfaces.md)."""
+    return (trial_seed - 1_000_000) // 10_000
+
+
+def split_by_eval_seed(task_result: dict) -> dict[int, dict]:
+    """One evaluation over several seeds, back into one {successes, trials, milestones} per seed."""
+    out: dict[int, dict] = {}
+    for t in task_result["per_trial"]:
+        s = out.setdefault(trial_eval_seed(t["seed"]), {"successes": 0, "trials": 0, "milestones": {}})
+        s["trials"] += 1
+        s["successes"] += bool(t["success"])
+        for name, hit in (t.get("milestones") or {}).items():
+            s["milestones"][name] = s["milestones"].get(name, 0) + bool(hit)
+    for s in out.values():
+        s["success"] = round(s["successes"] / s["trials"], 4)
+    return out
+
+
+def baseline_cells(selection: dict, ensembles: dict) -> dict[str, dict[int, dict]]:
+    """patch4 PRISM cells, task -> training seed -> {test, validation} successes out of trials."""
+    cells = list(selection["cells"])
+    for grid in ensembles["grids"].values():
+        cells += grid["cells"]
+    out: dict[str, dict[int, dict]] = {}
+    for c in cells:
+        if c["policy"] != "prism" or "validation" not in c:
+            continue
+        if c["seed"] in out.setdefault(c["task"], {}):
+            raise SystemExit(f"two patch4 cells for {c['task']} seed {c['seed']}")
+        out[c["task"]][c["seed"]] = {"test": c["successes"] / c["trials"],
+                                     "validation": c["validation"]["successes"] / c["validation"]["trials"]}
+    return out
+
+
+def sharp_cells(grid: Path) -> dict[str, dict]:
+    results = json.loads((grid / "results.json").read_text())
+    if results.get("encoder_id") != "patch4x8":
+        raise SystemExit(f"{grid}/results.json was run with encoder {results.get('encoder_id')!r}, not patch4x8")
+    out = {}
+    for c in results["cells"]:
+        if c["policy"] != "prism" or c["seed"] != 0:
+            continue
+        evaluation = json.loads((grid / "runs" / f"{c['task']}-lite-prism-seed0" / "eval" / "eval.json").read_text())
+        seeds = split_by_eval_seed(evaluation["tasks"][c["task"]])
+        if set(seeds) != {TEST_SEED, VALIDATION_SEED}:
+            raise SystemExit(f"{c['task']}: evaluated on seeds {sorted(seeds)}, expected {VALIDATION_SEED} and {TEST_SEED}")
+        out[c["task"]] = {"test": seeds[TEST_SEED], "validation": seeds[VALIDATION_SEED]}
+    return out
+
+
+def markdown(rows: list[dict]) -> str:
+    head = ("| task | patch4x8, seed 0: test | patch4, seed 0: test | patch4, 3-seed mean: test "
+            "| patch4x8, seed 0: validation | patch4, seed 0: validation | patch4, 3-seed mean: validation |")
+    lines = [head, "|---" * 7 + "|"]
+    keys = ("sharp_test", "base0_test", "base_mean_test", "sharp_val", "base0_val", "base_mean_val")
+    for r in rows:
+        st, sv = r["patch4x8"]["test"], r["patch4x8"]["validation"]
+        lines.append(f"| {r['task']} | **{st['success']:.2f}** ({st['successes']}/{st['trials']}) | {r['base0_test']:.2f} "
+                     f"| {r['base_mean_test']:.2f} | **{sv['success']:.2f}** ({sv['successes']}/{sv['trials']}) "
+                     f"| {r['base0_val']:.2f} | {r['base_mean_val']:.2f} |")
+    mean = {k: sum(r[k] for r in rows) / len(rows) for k in keys}
+    lines.append(f"| **average over {len(rows)} tasks** | **{mean['sharp_test']:.2f}** | {mean['base0_test']:.2f} "
+                 f"| {mean['base_mean_test']:.2f} | **{mean['sharp_val']:.2f}** | {mean['base0_val']:.2f} "
+                 f"| {mean['base_mean_val']:.2f} |")
+    return "\n".join(lines)
+
+
+def summarise(grid: Path, selection: dict, ensembles: dict) -> dict:
+    base, sharp = baseline_cells(selection, ensembles), sharp_cells(grid)
+    missing = [t for t in TASKS if t not in sharp]
+    rows = []
+    for task in [t for t in TASKS if t in sharp]:
+        b = base.get(task, {})
+        if sorted(b) != [0, 1, 2]:
+            raise SystemExit(f"{task}: patch4 training seeds {sorted(b)} in the committed results, expected 0, 1, 2")
+        s = sharp[task]
+        rows.append({"task": task, "patch4x8": s,
+                     "sharp_test": s["test"]["success"], "sharp_val": s["validation"]["success"],
+                     "base0_test": b[0]["test"], "base0_val": b[0]["validation"],
+                     "base_mean_test": round(sum(v["test"] for v in b.values()) / 3, 4),
+                     "base_mean_val": round(sum(v["validation"] for v in b.values()) / 3, 4),
+                     "patch4_seeds": b})
+    n = len(rows)
+    average = {k: round(sum(r[k] for r in rows) / n, 4) for k in
+               ("sharp_test", "base0_test", "base_mean_test", "sharp_val", "base0_val", "base_mean_val")} if n else {}
+    return {"rows": rows, "tasks_missing": missing, "average": average, "markdown": markdown(rows) if n else ""}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--grid", type=Path, required=True, help="the patch4x8 grid's --out folder")
+    ap.add_argument("--selection", type=Path, default=RESULTS / "seed_selection_validation.json")
+    ap.add_argument("--ensembles", type=Path, default=RESULTS / "seed_ensembles_validation.json")
+    ap.add_argument("--json", type=Path, help="write the summary here")
+    ap.add_argument("--date", default=str(__import__("datetime").date.today()))
+    ap.add_argument("--machine", default="", help="where the patch4x8 grid ran")
+    args = ap.parse_args(argv)
+    summary = summarise(args.grid, json.loads(args.selection.read_text()), json.loads(args.ensembles.read_text()))
+    out = {"what": "PRISM (lite_switches, 2000 steps, 50 demonstrations perturbed 0.15, training seed 0) on patch4x8 "
+                   "features against patch4, 20 trials on validation seed 1 and 20 on test seed 0 per task",
+           "date": args.date, "machine": args.machine,
+           "how": "docs/reproduce.md, 'sharper features on all eight lite tasks'; this file: "
+                  "python benchmarks/feature_sharpness_summary.py --grid outputs/px8 --json <this file>",
+           **summary}
+    print(out["markdown"])
+    if summary["tasks_missing"]:
+        print(f"not in the grid yet: {', '.join(summary['tasks_missing'])}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
