@@ -16,8 +16,6 @@ from prism.experiment import category_markdown, category_rows, task_markdown
 
 def _interrupted_eval_resumes(policy: str, json_path: Path) -> None:
     """prism eval finds the trials an interrupted run of the same evaluation wrote down and runs none again."""
-    import pytest
-
     import prism.evaluation.runner as runner
     from prism.cli import main
     from prism.evaluate import Checkpoint, evaluate_checkpoint, trial_journal
@@ -27,13 +25,10 @@ def _interrupted_eval_resumes(policy: str, json_path: Path) -> None:
     cfg = RolloutConfig(task="CookMeat", trials=1, seeds=(0,), num_envs=1, video_trials=0, camera_size=128)
     before = evaluate_checkpoint([Checkpoint.load(policy)], cfg, "cpu", progress=False, journal=journal)
     assert journal.exists()  # what a run killed before its report leaves behind
-    wave = runner._run_wave
-    runner._run_wave = lambda *a, **k: pytest.fail("a finished trial ran again")
-    try:
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(runner, "_run_wave", lambda *a, **k: pytest.fail("a finished trial ran again"))
         assert main(["eval", policy, "--task", "CookMeat", "--trials", "1", "--videos", "0", "--num-envs", "1",
                      "--json", str(json_path)]) == 0
-    finally:
-        runner._run_wave = wave
     assert json.loads(json_path.read_text())["tasks"]["CookMeat"]["per_trial"] == before.to_dict()["per_trial"]
     assert not journal.exists()
 
