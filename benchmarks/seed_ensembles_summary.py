@@ -36,7 +36,8 @@ REDUCTIONS = ("mean", "median")
 GRIDS = {"cook": "CookMeat", "bowls": "RelocateBowls", "rest3": "WashAndReturnToContainer, "
          "WashAndReturnToOriginalSpot, CookMeatAndVegetable", "nomem": "RetrieveFruit, memoryless baseline",
          "nomem_oil": "RetrieveOil, memoryless baseline",
-         "nomem3": "MicrowaveBreadsticks, WashAndReturnToContainer, memoryless baseline"}
+         "nomem3": "MicrowaveBreadsticks, WashAndReturnToContainer, memoryless baseline",
+         "nomem_wros": "WashAndReturnToOriginalSpot, memoryless baseline"}
 TEST_SEED, VALIDATION_SEED = 0, 1
 
 

@@ -137,7 +137,8 @@ def test_the_summary_script_reads_the_reproduce_commands_outputs(tmp_path):
     for name, task, policy in (("cook", "CookMeat", "prism"), ("bowls", "RelocateBowls", "prism"),
                                ("rest3", "WashAndReturnToContainer", "prism"),
                                ("nomem", "RetrieveFruit", "prism-nomem"), ("nomem_oil", "RetrieveOil", "prism-nomem"),
-                               ("nomem3", "WashAndReturnToContainer", "prism-nomem")):
+                               ("nomem3", "WashAndReturnToContainer", "prism-nomem"),
+                               ("nomem_wros", "WashAndReturnToOriginalSpot", "prism-nomem")):
         mine = [_cell(task, s, 4 + s, 6, policy=policy) for s in range(3)]
         row = ensemble_row(task, policy, mine, "mean", _result(9), _result(7, seeds=[1]) | {"seeds": [1]})
         _grid(tmp_path / "outputs", name, mine, [row]).write_text(json.dumps(
