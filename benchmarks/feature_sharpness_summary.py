@@ -5,15 +5,15 @@
 same. The question is whether the manipulation failures (RelocateBowls' first bowl,
 MicrowaveBreadsticks' door, RetrieveFruit's grasp) are the features' resolution.
 
-The ``patch4x8`` runs are one grid (``--seeds 0 --eval-seeds 1 0``, docs/reproduce.md); its trials
-are split back into validation seed 1 and test seed 0 from each run's ``eval/eval.json``. The
+The ``patch4x8`` runs are one grid (``--seeds 0 --eval-seeds 1 0``, docs/reproduce.md), and any grid of
+more training seeds (listed in a second table beside ``patch4``'s seeds); their trials are split back into validation seed 1 and test seed 0 from each run's ``eval/eval.json``. The
 ``patch4`` numbers are the same recipe's three training seeds, read from the committed results of
 the seed studies (``seed_selection_validation.json`` for RetrieveFruit, RetrieveOil and
 MicrowaveBreadsticks, the grids in ``seed_ensembles_validation.json`` for the rest): training seed
 0 is the paired comparison (same data order, only the features differ), the three-seed mean says
 how far one seed moves.
 
-    python benchmarks/feature_sharpness_summary.py --grid outputs/px8 \\
+    python benchmarks/feature_sharpness_summary.py --grid outputs/px8 outputs/px8_cmv \\
         --json benchmarks/results/patch4x8_lite8.json
 """
 
@@ -65,20 +65,37 @@ def baseline_cells(selection: dict, ensembles: dict) -> dict[str, dict[int, dict
     return out
 
 
-def sharp_cells(grid: Path) -> dict[str, dict]:
-    results = json.loads((grid / "results.json").read_text())
-    if results.get("encoder_id") != "patch4x8":
-        raise SystemExit(f"{grid}/results.json was run with encoder {results.get('encoder_id')!r}, not patch4x8")
-    out = {}
-    for c in results["cells"]:
-        if c["policy"] != "prism" or c["seed"] != 0:
-            continue
-        evaluation = json.loads((grid / "runs" / f"{c['task']}-lite-prism-seed0" / "eval" / "eval.json").read_text())
-        seeds = split_by_eval_seed(evaluation["tasks"][c["task"]])
-        if set(seeds) != {TEST_SEED, VALIDATION_SEED}:
-            raise SystemExit(f"{c['task']}: evaluated on seeds {sorted(seeds)}, expected {VALIDATION_SEED} and {TEST_SEED}")
-        out[c["task"]] = {"test": seeds[TEST_SEED], "validation": seeds[VALIDATION_SEED]}
+def sharp_cells(grids: list[Path]) -> dict[str, dict[int, dict]]:
+    """patch4x8 PRISM cells of every grid, task -> training seed -> {test, validation}."""
+    out: dict[str, dict[int, dict]] = {}
+    for grid in grids:
+        results = json.loads((grid / "results.json").read_text())
+        if results.get("encoder_id") != "patch4x8":
+            raise SystemExit(f"{grid}/results.json was run with encoder {results.get('encoder_id')!r}, not patch4x8")
+        for c in results["cells"]:
+            if c["policy"] != "prism":
+                continue
+            run = grid / "runs" / f"{c['task']}-lite-prism-seed{c['seed']}"
+            seeds = split_by_eval_seed(json.loads((run / "eval" / "eval.json").read_text())["tasks"][c["task"]])
+            if set(seeds) != {TEST_SEED, VALIDATION_SEED}:
+                raise SystemExit(f"{run}: evaluated on seeds {sorted(seeds)}, expected {VALIDATION_SEED} and {TEST_SEED}")
+            if c["seed"] in out.setdefault(c["task"], {}):
+                raise SystemExit(f"two patch4x8 runs of {c['task']} training seed {c['seed']}")
+            out[c["task"]][c["seed"]] = {"test": seeds[TEST_SEED], "validation": seeds[VALIDATION_SEED]}
     return out
+
+
+def seeds_markdown(sharp: dict[str, dict[int, dict]], base: dict[str, dict[int, dict]]) -> str:
+    """Every training seed of the tasks run with more than seed 0, both feature sets side by side."""
+    lines = ["| task | features | training seed | test | validation |", "|---" * 5 + "|"]
+    for task in [t for t in TASKS if len(sharp.get(t, {})) > 1]:
+        for seed, cell in sorted(sharp[task].items()):
+            t, v = cell["test"], cell["validation"]
+            lines.append(f"| {task} | patch4x8 | {seed} | {t['success']:.2f} ({t['successes']}/{t['trials']}) "
+                         f"| {v['success']:.2f} ({v['successes']}/{v['trials']}) |")
+        for seed, cell in sorted(base[task].items()):
+            lines.append(f"| {task} | patch4 | {seed} | {cell['test']:.2f} | {cell['validation']:.2f} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
 
 
 def markdown(rows: list[dict]) -> str:
@@ -98,8 +115,9 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def summarise(grid: Path, selection: dict, ensembles: dict) -> dict:
-    base, sharp = baseline_cells(selection, ensembles), sharp_cells(grid)
+def summarise(grids: list[Path], selection: dict, ensembles: dict) -> dict:
+    base, every_seed = baseline_cells(selection, ensembles), sharp_cells(grids)
+    sharp = {task: seeds[0] for task, seeds in every_seed.items() if 0 in seeds}
     missing = [t for t in TASKS if t not in sharp]
     rows = []
     for task in [t for t in TASKS if t in sharp]:
@@ -116,12 +134,16 @@ def summarise(grid: Path, selection: dict, ensembles: dict) -> dict:
     n = len(rows)
     average = {k: round(sum(r[k] for r in rows) / n, 4) for k in
                ("sharp_test", "base0_test", "base_mean_test", "sharp_val", "base0_val", "base_mean_val")} if n else {}
-    return {"rows": rows, "tasks_missing": missing, "average": average, "markdown": markdown(rows) if n else ""}
+    more = {task: {str(seed): cell for seed, cell in sorted(seeds.items()) if seed != 0}
+            for task, seeds in every_seed.items() if set(seeds) - {0}}
+    return {"rows": rows, "tasks_missing": missing, "average": average, "markdown": markdown(rows) if n else "",
+            "more_training_seeds": more, "markdown_seeds": seeds_markdown(every_seed, base)}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--grid", type=Path, required=True, help="the patch4x8 grid's --out folder")
+    ap.add_argument("--grid", type=Path, nargs="+", required=True,
+                    help="the patch4x8 grids' --out folders (training seed 0 of every task, and any more seeds)")
     ap.add_argument("--selection", type=Path, default=RESULTS / "seed_selection_validation.json")
     ap.add_argument("--ensembles", type=Path, default=RESULTS / "seed_ensembles_validation.json")
     ap.add_argument("--json", type=Path, help="write the summary here")
@@ -133,9 +155,10 @@ def main(argv: list[str] | None = None) -> int:
                    "features against patch4, 20 trials on validation seed 1 and 20 on test seed 0 per task",
            "date": args.date, "machine": args.machine,
            "how": "docs/reproduce.md, 'sharper features on all eight lite tasks'; this file: "
-                  "python benchmarks/feature_sharpness_summary.py --grid outputs/px8 --json <this file>",
+                  "python benchmarks/feature_sharpness_summary.py --grid outputs/px8 outputs/px8_cmv --json <this file>",
            **summary}
     print(out["markdown"])
+    print(out["markdown_seeds"])
     if summary["tasks_missing"]:
         print(f"not in the grid yet: {', '.join(summary['tasks_missing'])}")
     if args.json:
