@@ -21,9 +21,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from prism.evaluation.report import write_json  # noqa: E402
+
 RESULTS = ROOT / "benchmarks" / "results"
 TASKS = ("RetrieveFruit", "RetrieveOil", "MicrowaveBreadsticks", "CookMeat", "RelocateBowls",
          "WashAndReturnToContainer", "WashAndReturnToOriginalSpot", "CookMeatAndVegetable")
@@ -162,8 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     if summary["tasks_missing"]:
         print(f"not in the grid yet: {', '.join(summary['tasks_missing'])}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=1) + "\n")
+        write_json(args.json, out)
         print(f"wrote {args.json}")
     return 0
 
