@@ -37,7 +37,8 @@ GRIDS = {"cook": "CookMeat", "bowls": "RelocateBowls", "rest3": "WashAndReturnTo
          "WashAndReturnToOriginalSpot, CookMeatAndVegetable", "nomem": "RetrieveFruit, memoryless baseline",
          "nomem_oil": "RetrieveOil, memoryless baseline",
          "nomem3": "MicrowaveBreadsticks, WashAndReturnToContainer, memoryless baseline",
-         "nomem_wros": "WashAndReturnToOriginalSpot, memoryless baseline"}
+         "nomem_wros": "WashAndReturnToOriginalSpot, memoryless baseline",
+         "nomem_cook": "CookMeat, memoryless baseline"}
 TEST_SEED, VALIDATION_SEED = 0, 1
 
 

@@ -138,7 +138,8 @@ def test_the_summary_script_reads_the_reproduce_commands_outputs(tmp_path):
                                ("rest3", "WashAndReturnToContainer", "prism"),
                                ("nomem", "RetrieveFruit", "prism-nomem"), ("nomem_oil", "RetrieveOil", "prism-nomem"),
                                ("nomem3", "WashAndReturnToContainer", "prism-nomem"),
-                               ("nomem_wros", "WashAndReturnToOriginalSpot", "prism-nomem")):
+                               ("nomem_wros", "WashAndReturnToOriginalSpot", "prism-nomem"),
+                               ("nomem_cook", "CookMeat", "prism-nomem")):
         mine = [_cell(task, s, 4 + s, 6, policy=policy) for s in range(3)]
         row = ensemble_row(task, policy, mine, "mean", _result(9), _result(7, seeds=[1]) | {"seeds": [1]})
         _grid(tmp_path / "outputs", name, mine, [row]).write_text(json.dumps(
@@ -158,5 +159,5 @@ def test_the_summary_script_reads_the_reproduce_commands_outputs(tmp_path):
     # memory's margin: every task with both ensembles, PRISM's chosen reduction (mean: 15/20 on test)
     margin = data["markdown"]["memory_margin"].splitlines()
     assert [line.split(" | ")[0] for line in margin[2:]] == [
-        "| RetrieveFruit", "| RetrieveOil", "| WashAndReturnToContainer", "| **mean over 3 tasks**"]
+        "| RetrieveFruit", "| RetrieveOil", "| CookMeat", "| WashAndReturnToContainer", "| **mean over 4 tasks**"]
     assert "| RetrieveFruit | 0.75 (15/20) | 0.45 (9/20) | **+0.30** | 0.47 | 0.25 | +0.22 |" in margin
