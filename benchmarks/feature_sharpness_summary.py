@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from prism.evaluation.report import write_json  # noqa: E402
+from prism.evaluation.runner import eval_seed_of  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 TASKS = ("RetrieveFruit", "RetrieveOil", "MicrowaveBreadsticks", "CookMeat", "RelocateBowls",
@@ -35,16 +36,11 @@ TASKS = ("RetrieveFruit", "RetrieveOil", "MicrowaveBreadsticks", "CookMeat", "Re
 TEST_SEED, VALIDATION_SEED = 0, 1
 
 
-def trial_eval_seed(trial_seed: int) -> int:
-    """Trial i of evaluation seed s runs on scene 1_000_000 + 10_000 * s + i (docs/interfaces.md)."""
-    return (trial_seed - 1_000_000) // 10_000
-
-
 def split_by_eval_seed(task_result: dict) -> dict[int, dict]:
     """One evaluation over several seeds, back into one {successes, trials, milestones} per seed."""
     out: dict[int, dict] = {}
     for t in task_result["per_trial"]:
-        s = out.setdefault(trial_eval_seed(t["seed"]), {"successes": 0, "trials": 0, "milestones": {}})
+        s = out.setdefault(eval_seed_of(t["seed"]), {"successes": 0, "trials": 0, "milestones": {}})
         s["trials"] += 1
         s["successes"] += bool(t["success"])
         for name, hit in (t.get("milestones") or {}).items():
@@ -103,17 +99,18 @@ def seeds_markdown(sharp: dict[str, dict[int, dict]], base: dict[str, dict[int, 
     return "\n".join(lines) if len(lines) > 2 else ""
 
 
-def markdown(rows: list[dict]) -> str:
+AVERAGED = ("sharp_test", "base0_test", "base_mean_test", "sharp_val", "base0_val", "base_mean_val")
+
+
+def markdown(rows: list[dict], mean: dict) -> str:
     head = ("| task | patch4x8, seed 0: test | patch4, seed 0: test | patch4, 3-seed mean: test "
             "| patch4x8, seed 0: validation | patch4, seed 0: validation | patch4, 3-seed mean: validation |")
     lines = [head, "|---" * 7 + "|"]
-    keys = ("sharp_test", "base0_test", "base_mean_test", "sharp_val", "base0_val", "base_mean_val")
     for r in rows:
         st, sv = r["patch4x8"]["test"], r["patch4x8"]["validation"]
         lines.append(f"| {r['task']} | **{st['success']:.2f}** ({st['successes']}/{st['trials']}) | {r['base0_test']:.2f} "
                      f"| {r['base_mean_test']:.2f} | **{sv['success']:.2f}** ({sv['successes']}/{sv['trials']}) "
                      f"| {r['base0_val']:.2f} | {r['base_mean_val']:.2f} |")
-    mean = {k: sum(r[k] for r in rows) / len(rows) for k in keys}
     lines.append(f"| **average over {len(rows)} tasks** | **{mean['sharp_test']:.2f}** | {mean['base0_test']:.2f} "
                  f"| {mean['base_mean_test']:.2f} | **{mean['sharp_val']:.2f}** | {mean['base0_val']:.2f} "
                  f"| {mean['base_mean_val']:.2f} |")
@@ -136,12 +133,10 @@ def summarise(grids: list[Path], selection: dict, ensembles: dict) -> dict:
                      "base_mean_test": round(sum(v["test"] for v in b.values()) / 3, 4),
                      "base_mean_val": round(sum(v["validation"] for v in b.values()) / 3, 4),
                      "patch4_seeds": b})
-    n = len(rows)
-    average = {k: round(sum(r[k] for r in rows) / n, 4) for k in
-               ("sharp_test", "base0_test", "base_mean_test", "sharp_val", "base0_val", "base_mean_val")} if n else {}
+    average = {k: round(sum(r[k] for r in rows) / len(rows), 4) for k in AVERAGED} if rows else {}
     more = {task: {str(seed): cell for seed, cell in sorted(seeds.items()) if seed != 0}
             for task, seeds in every_seed.items() if set(seeds) - {0}}
-    return {"rows": rows, "tasks_missing": missing, "average": average, "markdown": markdown(rows) if n else "",
+    return {"rows": rows, "tasks_missing": missing, "average": average, "markdown": markdown(rows, average) if rows else "",
             "more_training_seeds": more, "markdown_seeds": seeds_markdown(every_seed, base)}
 
 

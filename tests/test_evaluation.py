@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from prism.evaluation.agents import EnsembleAgent, PolicyAgent
-from prism.evaluation.runner import EVAL_SEED_BASE, RolloutConfig, run_rollouts
+from prism.evaluation.runner import EVAL_SEED_BASE, RolloutConfig, eval_seed_of, run_rollouts
 from prism.evaluation.report import category_table, markdown_table
 
 
@@ -54,6 +54,11 @@ def _fake_module(monkeypatch):
         return orig(env_id, kwargs, modules=("_fake_env",), expert=expert)
 
     monkeypatch.setattr(runner, "EnvSpec", spec)
+
+
+def test_trial_seeds_name_their_evaluation_seed():
+    seeds = RolloutConfig(task="CookMeat", trials=3, seeds=(2, 0, 1)).trial_seeds()
+    assert [eval_seed_of(s) for s in seeds] == [2, 2, 2, 0, 0, 0, 1, 1, 1]
 
 
 def test_memory_policy_succeeds_and_memoryless_is_at_chance():

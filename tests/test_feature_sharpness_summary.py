@@ -46,7 +46,7 @@ def _committed():
 
 def test_trials_are_split_back_into_their_evaluation_seeds(tmp_path):
     m = _script()
-    assert [m.trial_eval_seed(s) for s in (1_000_000, 1_000_019, 1_010_000, 1_010_019)] == [0, 0, 1, 1]
+    assert [m.eval_seed_of(s) for s in (1_000_000, 1_000_019, 1_010_000, 1_010_019)] == [0, 0, 1, 1]
     grid = _fake_grid(tmp_path / "seed0", {"RetrieveFruit": (3, 1), "RelocateBowls": (0, 2)})
     seed2 = _fake_grid(tmp_path / "seed2", {"RelocateBowls": (4, 0)}, seed=2)
     summary = m.summarise([grid, seed2], *_committed())

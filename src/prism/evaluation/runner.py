@@ -1,7 +1,7 @@
 """Closed-loop rollouts: trials in waves of parallel env workers, crashes retried, seeds stated.
 
 Evaluation seeds are disjoint from collection seeds by construction: trial i of seed s runs
-the env with seed ``EVAL_SEED_BASE + 10_000 * s + i`` (collection uses seeds below 10^6).
+the env with seed ``EVAL_SEED_BASE + EVAL_SEED_STRIDE * s + i`` (collection uses seeds below 10^6).
 """
 
 from __future__ import annotations
@@ -19,6 +19,12 @@ if TYPE_CHECKING:
     from .journal import TrialJournal
 
 EVAL_SEED_BASE = 1_000_000
+EVAL_SEED_STRIDE = 10_000  # trials per evaluation seed, at most
+
+
+def eval_seed_of(trial_seed: int) -> int:
+    """The evaluation seed s whose trial ran on env seed ``trial_seed`` (the inverse of trial_seeds)."""
+    return (trial_seed - EVAL_SEED_BASE) // EVAL_SEED_STRIDE
 
 
 @dataclass
@@ -49,7 +55,7 @@ class RolloutConfig:
         return f"remembench/{self.task}-{self.variant}-v0"
 
     def trial_seeds(self) -> list[int]:
-        return [EVAL_SEED_BASE + 10_000 * s + i for s in self.seeds for i in range(self.trials)]
+        return [EVAL_SEED_BASE + EVAL_SEED_STRIDE * s + i for s in self.seeds for i in range(self.trials)]
 
 
 @dataclass
