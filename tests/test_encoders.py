@@ -58,6 +58,16 @@ def test_trainable_encoder_in_a_policy_trains():
     assert policy.tokenizer.vision.trunk[0][0].weight.grad.abs().sum() > 0
 
 
+def test_cnn_width_sets_the_policy_encoder_channels():
+    from prism.policies.registry import make_policy
+
+    policy = make_policy("prism", vision_encoder="cnn", image_size=32, tokens_per_camera=4, feature_dim=8,
+                         cameras=("cam",), state_dim=3, action_dim=2, cnn_width=8, use_language=False)
+    assert [stage[0].out_channels for stage in policy.tokenizer.vision.trunk] == [8, 16, 32, 32]
+    with pytest.raises(ValueError, match="cnn_width must be a positive integer"):
+        make_policy("prism", vision_encoder="cnn", cnn_width=0)
+
+
 def test_unknown_vision_encoder_is_named():
     with pytest.raises(ValueError, match="unknown vision encoder 'resnet'.*cnn, vit"):
         build_vision_encoder("resnet", 32, 16, 8)

@@ -241,6 +241,23 @@ def test_checkpoints_that_cannot_act_together_are_refused():
         check_ensemble([ckpt(), ckpt(action_dim=7)])
 
 
+def test_camera_size_follows_a_policy_that_encodes_pixels_itself():
+    from prism.evaluate import Checkpoint, EvaluationError, camera_size_for
+
+    def ckpt(vision=None, size=64):
+        policy = SimpleNamespace(config=SimpleNamespace(vision_encoder=vision, image_size=size))
+        return Checkpoint(path=f"run_{vision}_{size}", policy=policy, adapter=None, memory_stride=8, tasks=[])
+
+    assert camera_size_for([ckpt()]) == 128                      # frozen features: the default
+    assert camera_size_for([ckpt()], 96) == 96                   # ... or what was asked
+    assert camera_size_for([ckpt("cnn", 64)]) == 64              # pixels: the size it was trained on
+    assert camera_size_for([ckpt("cnn", 64), ckpt()], 64) == 64
+    with pytest.raises(EvaluationError, match=r"encodes 64x64 camera images itself.*--camera-size 64"):
+        camera_size_for([ckpt("cnn", 64)], 128)
+    with pytest.raises(EvaluationError, match="different sizes"):
+        camera_size_for([ckpt("cnn", 64), ckpt("vit", 32)])
+
+
 def test_crashed_env_is_reported_and_retried(tmp_path):
     marker = tmp_path / "crashed"
     c = cfg(trials=3, env_kwargs={"crash_seed": EVAL_SEED_BASE + 1, "crash_marker": str(marker)})

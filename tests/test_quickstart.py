@@ -91,7 +91,7 @@ def test_quickstart_smoke_end_to_end(tmp_path):
     assert not (tmp_path / "bad").exists()
 
 
-def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
+def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys):
     """prism experiment scaling at toy size: every n is trained (two at a time), evaluated and plotted;
     with --perturb its demonstrations are collected with execution noise, into their own file."""
     import h5py
@@ -202,12 +202,14 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
     assert saved["settings"]["checkpoint"] == ens[0]["checkpoints"] and saved["settings"]["ensemble_reduce"] == "mean"
     assert (chosen / "ensembles" / "CookMeat-lite-prism-seeds0-1-mean-select" / "eval.json").exists()
     assert "acting as one (mean of their chunks)" in (chosen / "table.md").read_text()
-    # --parallel-tasks: every task's runs in one pool of training processes, the same cells as task by task
+    # one run per task and two training processes: by default every task's runs go in one pool of
+    # training processes (as --parallel-tasks), the same cells as task by task
     both = tmp_path / "both"
     shutil.copytree(out / "data", both / "data")  # CookMeat's demonstrations are there; RetrieveFruit's are not
+    capsys.readouterr()
     assert main(["experiment", "grid", "--tasks", "CookMeat", "RetrieveFruit", "--policies", "prism",
-                 "--episodes", "2", "--trials", "1", "--perturb", "0.1", "--parallel-tasks",
-                 "--out", str(both), *toy]) == 0
+                 "--episodes", "2", "--trials", "1", "--perturb", "0.1", "--out", str(both), *toy]) == 0
+    assert "training runs of all tasks at once" in capsys.readouterr().out
     grid = json.loads((both / "results.json").read_text())
     assert [(c["task"], c["trials"]) for c in grid["cells"]] == [("CookMeat", 1), ("RetrieveFruit", 1)]
     for task in ("CookMeat", "RetrieveFruit"):
@@ -224,6 +226,22 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
         main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2",
               "--data-from", str(tmp_path / "nowhere"), "--out", str(tmp_path / "bad"), *toy])
     assert not (tmp_path / "bad").exists()  # refused before anything is written
+
+
+def test_grid_trains_tasks_together_only_when_task_by_task_leaves_processes_idle():
+    from prism.cli import build_parser
+    from prism.experiment import trains_tasks_together
+
+    assert trains_tasks_together(n_tasks=8, runs_per_task=1, train_processes=2)
+    assert not trains_tasks_together(n_tasks=8, runs_per_task=2, train_processes=2)  # prism + prism-nomem
+    assert not trains_tasks_together(n_tasks=1, runs_per_task=1, train_processes=2)
+    parse = build_parser().parse_args
+    base = ["experiment", "grid", "--tasks", "CookMeat", "--out", "o"]
+    assert parse(base).parallel_tasks is None  # decided by the rule above
+    assert parse(base + ["--parallel-tasks"]).parallel_tasks is True
+    assert parse(base + ["--task-by-task"]).parallel_tasks is False
+    with pytest.raises(SystemExit):
+        parse(base + ["--parallel-tasks", "--task-by-task"])
 
 
 def test_category_table_pools_tasks_and_averages_categories():

@@ -40,6 +40,8 @@ class PolicyConfig:
       vision_encoder     None: the batch carries ``observation.features.*``;
                          "cnn" / "vit": the policy encodes ``observation.images.*`` itself
       image_size         square image side for a trainable vision encoder
+      cnn_width          channels of the "cnn" encoder's first stage (doubled at stages 2 and 3);
+                         its cost grows with the square: 16 trains ~2x faster than 32 on a CPU
       use_language       whether the policy reads the ``task`` instruction
       language           "step": the instruction embedding is added to every step's proprio
                          token (default: attention stays purely relative in time);
@@ -85,6 +87,7 @@ class PolicyConfig:
     feature_dim: int = 128
     vision_encoder: str | None = None
     image_size: int = 128
+    cnn_width: int = 32
     use_language: bool = True
     language: str = "step"
     text_dim: int = 384
@@ -110,7 +113,7 @@ class PolicyConfig:
         self.cameras = tuple(self.cameras)
         for name in ("state_dim", "action_dim", "tokens_per_camera", "feature_dim", "text_dim",
                      "memory_steps", "chunk_size", "d_model", "n_layers", "n_heads",
-                     "head_hidden", "image_size", "head_components"):
+                     "head_hidden", "image_size", "cnn_width", "head_components"):
             value = getattr(self, name)
             _check(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
                    f"{name} must be a positive integer, got {value!r}")

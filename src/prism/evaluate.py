@@ -24,7 +24,7 @@ from typing import Any
 
 from .evaluation.agents import ENSEMBLE_REDUCTIONS, EnsembleAgent, PolicyAgent
 from .evaluation.report import category_table, markdown_table, plot_gate_trace, write_json, write_videos
-from .evaluation.runner import RolloutConfig, RolloutResult, run_rollouts
+from .evaluation.runner import DEFAULT_CAMERA_SIZE, RolloutConfig, RolloutResult, run_rollouts
 from .train import TRAINING_DATA_FILE
 
 CATEGORY_NAMES = {"spatial": "spatial", "prospective": "prospective", "associative": "object-associative",
@@ -78,6 +78,13 @@ class Checkpoint:
             raise EvaluationError(f"checkpoint {self.path} was trained on {self.tasks}, not on {task!r}; "
                                   "evaluate one of those, or pass --allow-other-task to run it anyway")
 
+    @property
+    def image_size(self) -> int | None:
+        """The camera image side the policy's own vision encoder was built for; None when it reads
+        frozen features (their encoder pools any image size)."""
+        cfg = self.policy.config
+        return int(cfg.image_size) if cfg.vision_encoder is not None else None
+
     def env_options(self) -> dict:
         """Env options the policy's inputs need beyond the defaults (privileged object coordinates)."""
         return {"object_coords": True} if self.adapter.object_coords else {}
@@ -119,6 +126,25 @@ def check_ensemble(ckpts: list[Checkpoint]) -> None:
         raise EvaluationError(f"ensemble members predict different action sizes {sorted(dims)}")
 
 
+def camera_size_for(ckpts: list[Checkpoint], requested: int | None = None) -> int:
+    """The camera image side to render for these checkpoints: what a policy with its own vision encoder
+    was built for, else ``requested`` (default DEFAULT_CAMERA_SIZE). A requested size that such a
+    policy cannot read is refused before any environment starts."""
+    needed = {c.image_size for c in ckpts} - {None}
+    if len(needed) > 1:
+        raise EvaluationError(f"ensemble members encode camera images of different sizes "
+                              f"{[(str(c.path), c.image_size) for c in ckpts]}; ensemble policies with the same inputs")
+    if not needed:
+        return requested or DEFAULT_CAMERA_SIZE
+    size = needed.pop()
+    if requested is not None and requested != size:
+        path = next(c.path for c in ckpts if c.image_size == size)
+        raise EvaluationError(f"checkpoint {path} encodes {size}x{size} camera images itself "
+                              f"(vision_encoder={ckpts[0].policy.config.vision_encoder!r}), not {requested}x{requested}; "
+                              f"pass --camera-size {size} or leave it out")
+    return size
+
+
 def ensemble_name(ckpts: list[Checkpoint]) -> str:
     names = {c.policy.name for c in ckpts}
     return f"{names.pop() if len(names) == 1 else 'mixed'}-ensemble{len(ckpts)}"
@@ -139,7 +165,8 @@ def evaluate_checkpoint(ckpt: Checkpoint | list[Checkpoint], cfg: RolloutConfig,
 
     torch.set_num_threads(threads)
     ckpts = ckpt if isinstance(ckpt, list) else [ckpt]
-    cfg = dataclasses.replace(cfg, env_kwargs={**ckpts[0].env_options(), **cfg.env_kwargs})
+    cfg = dataclasses.replace(cfg, camera_size=camera_size_for(ckpts, cfg.camera_size),
+                              env_kwargs={**ckpts[0].env_options(), **cfg.env_kwargs})
     if journal is not None:
         identity = {"checkpoints": [{"path": str(c.path), "sha256": folder_fingerprint(c.path)} for c in ckpts],
                     "memory_stride": ckpts[0].memory_stride, "temporal_ensemble": temporal_ensemble,
@@ -187,7 +214,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, help="folder for videos, plots and results.md (default: beside --json)")
     p.add_argument("--num-envs", type=int, default=2, help="parallel environment processes")
     p.add_argument("--videos", type=int, default=2, help="trials per task saved as MP4")
-    p.add_argument("--camera-size", type=int, default=128)
+    p.add_argument("--camera-size", type=int,
+                   help=f"square camera image side (default: the size a checkpoint with its own vision encoder "
+                        f"was trained on, else {DEFAULT_CAMERA_SIZE})")
     p.add_argument("--memory-stride", type=int, help="override the training data's memory stride")
     p.add_argument("--retries", type=int, default=2, help="retries of a trial whose environment crashed")
     p.add_argument("--temporal-ensemble", type=float, metavar="M",
@@ -210,10 +239,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         ckpts = [Checkpoint.load(path, args.memory_stride) for path in args.checkpoint]
+        camera_size = camera_size_for(ckpts, args.camera_size)
         for ckpt in ckpts:
             for t in args.task:
                 ckpt.check_task(t, args.allow_other_task)
-                ckpt.check_layout(t, args.variant, args.camera_size)
+                ckpt.check_layout(t, args.variant, camera_size)
         if len(ckpts) > 1:
             check_ensemble(ckpts)
     except (EvaluationError, FileNotFoundError, KeyError, ValueError) as e:
@@ -225,7 +255,7 @@ def run(args: argparse.Namespace) -> int:
     for t in args.task:
         cfg = RolloutConfig(task=t, variant=args.variant, trials=args.trials, seeds=tuple(args.seeds),
                             num_envs=args.num_envs, video_trials=args.videos, retries=args.retries,
-                            camera_size=args.camera_size)
+                            camera_size=camera_size)
         results.append(evaluate_checkpoint(ckpts, cfg, args.device, temporal_ensemble=args.temporal_ensemble,
                                            ensemble_reduce=args.ensemble, journal=trial_journal(args.json, t)))
     extra = {"temporal_ensemble": args.temporal_ensemble}

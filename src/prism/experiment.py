@@ -128,11 +128,17 @@ def grid_tables(cells: list[dict]) -> tuple[dict, str]:
     return table, category_markdown(table) + "\n" + task_markdown(cells) + "\n" + milestone_table(pooled_milestones(cells))
 
 
+def trains_tasks_together(n_tasks: int, runs_per_task: int, train_processes: int) -> bool:
+    """The grid's default order: train the runs of all tasks in one pool when task by task would leave
+    training processes idle (fewer runs per task than processes), else one task after another."""
+    return n_tasks > 1 and runs_per_task < train_processes
+
+
 def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path, *, episodes: int, trials: int,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
              recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
              train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None,
-             data_from: Path | None = None, checkpoint: str = "final", parallel_tasks: bool = False,
+             data_from: Path | None = None, checkpoint: str = "final", parallel_tasks: bool | None = None,
              select_on: tuple[int, ...] = (), ensemble: str | None = None) -> dict:
     from .grid_merge import declared_training
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
@@ -145,6 +151,11 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     check_selection(select_on, eval_seeds, seeds)
     check_ensemble_choice(ensemble, seeds)
     training = declared_training(checked)
+    if parallel_tasks is None:
+        parallel_tasks = trains_tasks_together(len(tasks), len(policies) * len(seeds), train_processes)
+        if parallel_tasks:
+            print(f"grid: {len(policies) * len(seeds)} run(s) per task and {train_processes} training processes: "
+                  "collecting every task first, then training runs of all tasks at once (--task-by-task: not)")
     # one dataset per task for every policy; with object coordinates if any policy reads them
     coords = needs_object_coords(policies)
     data_dir = data_dir_for(out, data_from, tasks, variant, object_coords=coords, perturb=perturb)
@@ -391,10 +402,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also evaluate, per task and policy, the policies of all training seeds acting as one "
                         "(prism eval A B C --ensemble; their chunks combined by this statistic) on --eval-seeds and "
                         "any --select-on seeds, reported beside the mean and best seed (needs two or more --seeds)")
-    g.add_argument("--parallel-tasks", action="store_true",
-                   help="collect every task's demonstrations first, then train the runs of all tasks "
-                        "--train-processes at a time (uses every process even with one policy and seed; "
-                        "default: task by task, each task's results as soon as it is done)")
+    order = g.add_mutually_exclusive_group()
+    order.add_argument("--parallel-tasks", action="store_true", default=None,
+                       help="collect every task's demonstrations first, then train the runs of all tasks "
+                            "--train-processes at a time (default when a task has fewer runs than "
+                            "--train-processes, e.g. one policy and one seed)")
+    order.add_argument("--task-by-task", dest="parallel_tasks", action="store_false",
+                       help="collect, train and evaluate one task after another, each task's results as soon as "
+                            "it is done (default when a task has at least --train-processes runs)")
     s = sub.add_parser("scaling", parents=[common], help="success vs memory n for one task")
     s.add_argument("--task", required=True)
     s.add_argument("--policy", default="prism")

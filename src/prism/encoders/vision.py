@@ -15,9 +15,11 @@ from .vit import ViTConfig, ViTEncoder, default_patch_size
 VISION_ENCODERS = ("cnn", "vit")
 
 
-def build_vision_encoder(name: str, image_size: int, num_tokens: int, feature_dim: int) -> nn.Module:
+def build_vision_encoder(name: str, image_size: int, num_tokens: int, feature_dim: int,
+                         cnn_width: int = 32) -> nn.Module:
+    """``cnn_width``: channels of the CNN's first stage (the ViT ignores it)."""
     if name == "cnn":
-        return ConvTokenEncoder(CNNConfig(num_tokens=num_tokens, feature_dim=feature_dim))
+        return ConvTokenEncoder(CNNConfig(num_tokens=num_tokens, feature_dim=feature_dim, width=cnn_width))
     if name == "vit":
         patch = default_patch_size(image_size, num_tokens)
         return ViTEncoder(ViTConfig(image_size=image_size, patch_size=patch, dim=128, depth=2, heads=4,

@@ -20,6 +20,7 @@ if TYPE_CHECKING:
 
 EVAL_SEED_BASE = 1_000_000
 EVAL_SEED_STRIDE = 10_000  # trials per evaluation seed, at most
+DEFAULT_CAMERA_SIZE = 128
 
 
 def eval_seed_of(trial_seed: int) -> int:
@@ -37,7 +38,7 @@ class RolloutConfig:
     max_steps: int | None = None
     video_trials: int = 2
     retries: int = 2
-    camera_size: int = 128
+    camera_size: int | None = None  # None: DEFAULT_CAMERA_SIZE (prism eval: what the checkpoint needs)
     env_kwargs: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -165,7 +166,7 @@ def run_rollouts(agent: PolicyAgent | ExpertAgent, cfg: RolloutConfig, progress:
     The remaining trials run in the same waves as they would have (a journal records whole waves), so
     on one machine a resumed evaluation gives the uninterrupted one's trials; its videos show the
     first trials run in the last sitting."""
-    kwargs = {"camera_size": cfg.camera_size, **cfg.env_kwargs}
+    kwargs = {"camera_size": cfg.camera_size or DEFAULT_CAMERA_SIZE, **cfg.env_kwargs}
     spec = EnvSpec(cfg.env_id, kwargs, expert=getattr(agent, "expert_kwargs", None))
     seeds = cfg.trial_seeds()
     done, gate_trace = journal.load() if journal is not None else ({}, [])

@@ -63,7 +63,8 @@ class ObservationTokenizer(nn.Module):
             from ..encoders.vision import build_vision_encoder
 
             self.vision = build_vision_encoder(cfg.vision_encoder, image_size=cfg.image_size,
-                                               num_tokens=cfg.tokens_per_camera, feature_dim=cfg.feature_dim)
+                                               num_tokens=cfg.tokens_per_camera, feature_dim=cfg.feature_dim,
+                                               cnn_width=cfg.cnn_width)
         self.text_proj = nn.Linear(cfg.text_dim, d) if cfg.use_language else None
 
     def visual_tokens(self, features: list[Tensor]) -> Tensor:
