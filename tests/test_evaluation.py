@@ -244,18 +244,36 @@ def test_checkpoints_that_cannot_act_together_are_refused():
 def test_camera_size_follows_a_policy_that_encodes_pixels_itself():
     from prism.evaluate import Checkpoint, EvaluationError, camera_size_for
 
-    def ckpt(vision=None, size=64):
+    def ckpt(vision=None, size=64, trained=None):
         policy = SimpleNamespace(config=SimpleNamespace(vision_encoder=vision, image_size=size))
-        return Checkpoint(path=f"run_{vision}_{size}", policy=policy, adapter=None, memory_stride=8, tasks=[])
+        return Checkpoint(path=f"run_{vision}_{size}", policy=policy, adapter=None, memory_stride=8, tasks=[],
+                          camera_size=trained)
 
-    assert camera_size_for([ckpt()]) == 128                      # frozen features: the default
-    assert camera_size_for([ckpt()], 96) == 96                   # ... or what was asked
+    assert camera_size_for([ckpt()]) == 128                      # frozen features, size not recorded: the default
+    assert camera_size_for([ckpt(trained=64)]) == 64             # ... recorded: what the demonstrations had
+    assert camera_size_for([ckpt(trained=64)], 96) == 96         # ... or what was asked
+    with pytest.raises(EvaluationError, match="trained on camera images of different sizes"):
+        camera_size_for([ckpt(trained=64), ckpt(trained=128)])
     assert camera_size_for([ckpt("cnn", 64)]) == 64              # pixels: the size it was trained on
     assert camera_size_for([ckpt("cnn", 64), ckpt()], 64) == 64
     with pytest.raises(EvaluationError, match=r"encodes 64x64 camera images itself.*--camera-size 64"):
         camera_size_for([ckpt("cnn", 64)], 128)
     with pytest.raises(EvaluationError, match="different sizes"):
         camera_size_for([ckpt("cnn", 64), ckpt("vit", 32)])
+
+
+def test_evaluate_checkpoint_renders_at_the_resolved_camera_size(monkeypatch):
+    import prism.evaluate as ev
+
+    seen = []
+    monkeypatch.setattr(ev, "PolicyAgent", lambda *a, **k: "agent")
+    monkeypatch.setattr(ev, "run_rollouts", lambda agent, cfg, **k: seen.append(cfg.camera_size))
+    policy = SimpleNamespace(config=SimpleNamespace(vision_encoder=None, image_size=128))
+    ckpt = ev.Checkpoint(path="run", policy=policy, adapter=SimpleNamespace(object_coords=False), memory_stride=8,
+                         tasks=[], camera_size=48)
+    ev.evaluate_checkpoint(ckpt, RolloutConfig(task="CookMeat"), progress=False)
+    ev.evaluate_checkpoint(ckpt, RolloutConfig(task="CookMeat", camera_size=96), progress=False)
+    assert seen == [48, 96]
 
 
 def test_crashed_env_is_reported_and_retried(tmp_path):

@@ -11,6 +11,7 @@ import torch
 import yaml
 from safetensors.torch import load_file
 
+from prism.config import ConfigError
 from prism.experiment import category_markdown, category_rows, task_markdown
 
 
@@ -46,6 +47,8 @@ def test_quickstart_smoke_end_to_end(tmp_path):
         assert r["trials"] == 2 and 0.0 <= r["success"] <= 1.0
         assert (out / "runs" / name / "policy" / "model.safetensors").exists()
         assert (out / "eval" / name / "eval.json").exists()
+        # the evaluator renders at the size the demonstrations were collected at
+        assert json.loads((out / "runs" / name / "policy" / "training_data.json").read_text())["camera_size"] == 128
     assert (out / "success.png").stat().st_size > 0
     assert list((out / "eval" / "prism" / "videos").glob("*.mp4"))
     assert (out / "gate_trace.png").exists()
@@ -226,6 +229,31 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
         main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2",
               "--data-from", str(tmp_path / "nowhere"), "--out", str(tmp_path / "bad"), *toy])
     assert not (tmp_path / "bad").exists()  # refused before anything is written
+
+
+def test_grid_trains_and_evaluates_a_pixel_policy_at_its_camera_size(tmp_path):
+    """The CNN recipe through the same grid: demonstrations at 32 px in their own file, no feature cache,
+    the policy's encoder built for 32 px, and the evaluation rendering at 32 px (at the default 128 the
+    policy would refuse its images)."""
+    from prism.cli import main
+
+    out = tmp_path / "px"
+    toy = ["train.max_steps=3", "train.batch_size=2", "train.warmup_steps=1", "train.checkpoint_every=3",
+           "model.d_model=32", "model.head_hidden=32", "data.memory_steps=8", "model.cnn_width=4"]
+    assert main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--recipe", "lite_switches_cnn",
+                 "--camera-size", "32", "--episodes", "1", "--trials", "1", "--out", str(out), *toy]) == 0
+    grid = json.loads((out / "results.json").read_text())
+    assert grid["camera_size"] == 32 and grid["encoder_id"] is None and grid["cells"][0]["trials"] == 1
+    assert (out / "data" / "CookMeat-lite-px32.hdf5").exists() and not list((out / "data").glob("*.features"))
+    policy = out / "runs" / "CookMeat-lite-prism-seed0" / "policy"
+    cfg = json.loads((policy / "config.json").read_text())["config"]
+    assert (cfg["vision_encoder"], cfg["image_size"], cfg["cnn_width"]) == ("cnn", 32, 4)
+    assert json.loads((policy / "training_data.json").read_text())["camera_size"] == 32
+    # a feature encoder on a pixel recipe is refused before any collection
+    with pytest.raises(ConfigError, match="encodes pixels itself"):
+        main(["experiment", "grid", "--tasks", "CookMeat", "--recipe", "lite_switches_cnn", "--encoder", "patch4",
+              "--out", str(tmp_path / "bad")])
+    assert not (tmp_path / "bad").exists()
 
 
 def test_grid_trains_tasks_together_only_when_task_by_task_leaves_processes_idle():

@@ -52,6 +52,7 @@ class Checkpoint:
     adapter: Any
     memory_stride: int
     tasks: list[str]
+    camera_size: int | None = None  # the training demonstrations' camera image side, where recorded
 
     @classmethod
     def load(cls, path: str | Path, memory_stride: int | None = None) -> "Checkpoint":
@@ -71,7 +72,8 @@ class Checkpoint:
         if (path / TRAINING_DATA_FILE).exists():
             info = json.loads((path / TRAINING_DATA_FILE).read_text())
         stride = memory_stride or int(info.get("memory_stride", 1))
-        return cls(path, policy, adapter, stride, list(info.get("tasks", [])))
+        size = info.get("camera_size")
+        return cls(path, policy, adapter, stride, list(info.get("tasks", [])), int(size) if size else None)
 
     def check_task(self, task: str, allow_other: bool = False) -> None:
         if self.tasks and task not in self.tasks and not allow_other:
@@ -128,14 +130,21 @@ def check_ensemble(ckpts: list[Checkpoint]) -> None:
 
 def camera_size_for(ckpts: list[Checkpoint], requested: int | None = None) -> int:
     """The camera image side to render for these checkpoints: what a policy with its own vision encoder
-    was built for, else ``requested`` (default DEFAULT_CAMERA_SIZE). A requested size that such a
-    policy cannot read is refused before any environment starts."""
+    was built for; else ``requested``; else the size the training demonstrations were rendered at
+    (default DEFAULT_CAMERA_SIZE), so frozen features see what they saw in training. A requested size
+    that a pixel policy cannot read is refused before any environment starts."""
     needed = {c.image_size for c in ckpts} - {None}
     if len(needed) > 1:
         raise EvaluationError(f"ensemble members encode camera images of different sizes "
                               f"{[(str(c.path), c.image_size) for c in ckpts]}; ensemble policies with the same inputs")
     if not needed:
-        return requested or DEFAULT_CAMERA_SIZE
+        if requested is not None:
+            return requested
+        trained = {c.camera_size for c in ckpts} - {None}
+        if len(trained) > 1:
+            raise EvaluationError(f"ensemble members were trained on camera images of different sizes "
+                                  f"{[(str(c.path), c.camera_size) for c in ckpts]}; pass --camera-size to choose one")
+        return trained.pop() if trained else DEFAULT_CAMERA_SIZE
     size = needed.pop()
     if requested is not None and requested != size:
         path = next(c.path for c in ckpts if c.image_size == size)
@@ -215,8 +224,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-envs", type=int, default=2, help="parallel environment processes")
     p.add_argument("--videos", type=int, default=2, help="trials per task saved as MP4")
     p.add_argument("--camera-size", type=int,
-                   help=f"square camera image side (default: the size a checkpoint with its own vision encoder "
-                        f"was trained on, else {DEFAULT_CAMERA_SIZE})")
+                   help=f"square camera image side (default: the size the checkpoint's training demonstrations were "
+                        f"rendered at, where recorded, else {DEFAULT_CAMERA_SIZE}; a policy with its own vision "
+                        "encoder reads only the size it was trained on)")
     p.add_argument("--memory-stride", type=int, help="override the training data's memory stride")
     p.add_argument("--retries", type=int, default=2, help="retries of a trial whose environment crashed")
     p.add_argument("--temporal-ensemble", type=float, metavar="M",

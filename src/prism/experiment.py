@@ -21,6 +21,7 @@ import math
 from pathlib import Path
 
 from .evaluation.report import milestone_table, write_json
+from .evaluation.runner import DEFAULT_CAMERA_SIZE
 
 
 def _cell_row(policy: str, task: str, policy_dir, result: dict, seed: int, seconds_train: float,
@@ -136,9 +137,10 @@ def trains_tasks_together(n_tasks: int, runs_per_task: int, train_processes: int
 
 def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path, *, episodes: int, trials: int,
              eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2, num_envs: int = 2,
-             recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str = "patch4",
+             recipe: str = "quickstart.yaml", overrides: list[str] = (), encoder_id: str | None = None,
              train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None,
              data_from: Path | None = None, checkpoint: str = "final", parallel_tasks: bool | None = None,
+             camera_size: int = DEFAULT_CAMERA_SIZE,
              select_on: tuple[int, ...] = (), ensemble: str | None = None) -> dict:
     from .grid_merge import declared_training
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
@@ -147,6 +149,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     from .seed_selection import check_selection, select_training_seeds, selection_markdown
 
     checked = check_training(policies, recipe, overrides, encoder_id)[0]
+    encoder_id = checked.data.encoder_id  # the recipe's unless --encoder; None: the policy encodes pixels
     check_checkpoint_choice(checkpoint, checked)
     check_selection(select_on, eval_seeds, seeds)
     check_ensemble_choice(ensemble, seeds)
@@ -158,7 +161,8 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
                   "collecting every task first, then training runs of all tasks at once (--task-by-task: not)")
     # one dataset per task for every policy; with object coordinates if any policy reads them
     coords = needs_object_coords(policies)
-    data_dir = data_dir_for(out, data_from, tasks, variant, object_coords=coords, perturb=perturb)
+    data_dir = data_dir_for(out, data_from, tasks, variant, object_coords=coords, perturb=perturb,
+                            camera_size=camera_size)
     Path(out).mkdir(parents=True, exist_ok=True)  # only once the inputs are checked
 
     def runs_of(task: str) -> list[tuple[str, str, int, str]]:
@@ -171,7 +175,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
 
     def collect(task: str) -> Path:
         return prepare_data(task, variant, episodes, data_dir, workers=workers, encoder_id=encoder_id,
-                            object_coords=coords, perturb=perturb)
+                            object_coords=coords, perturb=perturb, camera_size=camera_size)
 
     def trained_batches():
         """(runs, their trained (policy_dir, seconds)): task by task, each task's results coming in as
@@ -224,7 +228,8 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
             "train_seeds": seeds, "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "variant": variant, "recipe": recipe, "overrides": list(overrides), "training": training,
             "collect_perturb": perturb,
-            "encoder_id": encoder_id, "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint,
+            "encoder_id": encoder_id, "camera_size": camera_size, "temporal_ensemble": temporal_ensemble,
+            "checkpoint": checkpoint,
             "select_on": list(select_on), "selection": selection, "ensemble": ensemble, "ensembles": ensembles,
             "data_dir": str(data_dir)}
     write_json(out / "results.json", data)
@@ -267,15 +272,17 @@ def evaluate_seed_ensembles(cells: list[dict], out: Path, reduce: str, *, varian
 def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism", seeds: list[int] = (0,),
                 episodes: int, trials: int, eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2,
                 num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
-                encoder_id: str = "patch4", train_processes: int = 2, perturb: float = 0.0,
+                encoder_id: str | None = None, train_processes: int = 2, perturb: float = 0.0,
                 temporal_ensemble: float | None = None, data_from: Path | None = None,
-                checkpoint: str = "final", ensemble: str | None = None) -> dict:
+                checkpoint: str = "final", ensemble: str | None = None,
+                camera_size: int = DEFAULT_CAMERA_SIZE) -> dict:
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
     from .seed_ensembles import check_ensemble_choice
 
     check_ensemble_choice(ensemble, seeds)
     checked = check_training([policy], recipe, overrides, encoder_id)[0]
+    encoder_id = checked.data.encoder_id
     check_checkpoint_choice(checkpoint, checked)
     window = checked.data.memory_steps
     if window is not None and max(memory) > window:
@@ -283,10 +290,11 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
                          f"such a budget would never see more than {window} steps; add the override "
                          f"data.memory_steps={max(memory)} so every cell trains on the same, long enough windows")
     coords = needs_object_coords([policy])
-    data_dir = data_dir_for(out, data_from, [task], variant, object_coords=coords, perturb=perturb)
+    data_dir = data_dir_for(out, data_from, [task], variant, object_coords=coords, perturb=perturb,
+                            camera_size=camera_size)
     Path(out).mkdir(parents=True, exist_ok=True)  # only once the inputs are checked
     dataset = prepare_data(task, variant, episodes, data_dir, workers=workers, encoder_id=encoder_id,
-                           object_coords=coords, perturb=perturb)
+                           object_coords=coords, perturb=perturb, camera_size=camera_size)
     runs = [(n, seed, f"{task}-{variant}-{policy}-n{n}-seed{seed}") for n in memory for seed in seeds]
     configs = [run_config_for(policy, dataset, out / "runs", name, recipe=recipe, seed=seed,
                               overrides=[*overrides, f"model.memory_steps={n}"], encoder_id=encoder_id)
@@ -308,8 +316,8 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
                                         checkpoint=checkpoint, per_memory=True, videos=0) if ensemble else []
     data = {"task": task, "variant": variant, "policy": policy, "cells": cells, "memory_steps": memory,
             "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
-            "collect_perturb": perturb, "encoder_id": encoder_id, "temporal_ensemble": temporal_ensemble,
-            "checkpoint": checkpoint, "ensemble": ensemble, "ensembles": ensembles, "data_dir": str(data_dir)}
+            "collect_perturb": perturb, "encoder_id": encoder_id, "camera_size": camera_size,
+            "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint, "ensemble": ensemble, "ensembles": ensembles, "data_dir": str(data_dir)}
     if ensembles:
         data["markdown"] = scaling_ensemble_markdown(ensembles)
         print(data["markdown"])
@@ -373,7 +381,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_argument("--recipe", default="quickstart.yaml",
                         help="training config: a YAML file or a name in configs/, e.g. lite, lite_switches "
                              "(default: quickstart)")
-    common.add_argument("--encoder", default="patch4", help="frozen encoder id for the feature cache (the quickstart recipe's)")
+    common.add_argument("--encoder", help="frozen encoder id for the feature cache (default: the recipe's "
+                                          "data.encoder_id: patch4 in the shipped feature recipes, none in "
+                                          "lite_switches_cnn, whose policy encodes pixels itself)")
+    common.add_argument("--camera-size", type=int, default=DEFAULT_CAMERA_SIZE,
+                        help="square camera image side of the demonstrations (its own data file when not "
+                             f"{DEFAULT_CAMERA_SIZE}); the evaluation renders at the same size")
     common.add_argument("--perturb", type=float, default=0.0,
                         help="collect the demonstrations with DART-style execution noise of this std "
                              "(remembench collect --perturb; its own data file)")
@@ -437,7 +450,8 @@ def run(args: argparse.Namespace) -> int:
                   workers=args.workers, num_envs=args.num_envs, recipe=recipe_name(args.recipe),
                   overrides=args.overrides,
                   encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb,
-                  temporal_ensemble=args.temporal_ensemble, data_from=args.data_from, checkpoint=args.checkpoint)
+                  temporal_ensemble=args.temporal_ensemble, data_from=args.data_from, checkpoint=args.checkpoint,
+                  camera_size=args.camera_size)
     if args.experiment == "grid":
         run_grid(args.tasks, args.policies, args.seeds, args.out, parallel_tasks=args.parallel_tasks,
                  select_on=tuple(args.select_on), ensemble=args.ensemble, **common)

@@ -16,6 +16,8 @@ import threading
 import time
 from pathlib import Path
 
+from .evaluation.runner import DEFAULT_CAMERA_SIZE
+
 
 def configs_dir() -> Path:
     """The repository's configs/ folder (training recipes)."""
@@ -30,16 +32,17 @@ def needs_object_coords(policies) -> bool:
 
 
 def dataset_path(task: str, variant: str, out_dir: Path, *, object_coords: bool = False,
-                 perturb: float = 0.0) -> Path:
+                 perturb: float = 0.0, camera_size: int = DEFAULT_CAMERA_SIZE) -> Path:
     """Where the pipeline keeps one task's demonstrations: settings that change the recording
-    (object coordinates, execution noise) get their own file, as a resumed collection must keep
-    its settings."""
+    (object coordinates, execution noise, another camera size) get their own file, as a resumed
+    collection must keep its settings."""
     suffix = ("-coords" if object_coords else "") + (f"-perturb{perturb:g}" if perturb > 0 else "")
+    suffix += f"-px{camera_size}" if camera_size != DEFAULT_CAMERA_SIZE else ""
     return Path(out_dir) / f"{task}-{variant}{suffix}.hdf5"
 
 
 def data_dir_for(out: Path, data_from: Path | None, tasks: list[str], variant: str, *, object_coords: bool = False,
-                 perturb: float = 0.0) -> Path:
+                 perturb: float = 0.0, camera_size: int = DEFAULT_CAMERA_SIZE) -> Path:
     """``OUT/data``, or ``--data-from DIR`` (an earlier run's ``OUT/data``) once every task's file
     is found there: a mistyped folder must not start a fresh collection somewhere else."""
     if data_from is None:
@@ -47,29 +50,35 @@ def data_dir_for(out: Path, data_from: Path | None, tasks: list[str], variant: s
     if not Path(data_from).is_dir():
         raise FileNotFoundError(f"--data-from {data_from}: no such folder; give an earlier run's OUT/data "
                                 "folder, or drop --data-from to collect into OUT/data")
-    files = [dataset_path(t, variant, data_from, object_coords=object_coords, perturb=perturb) for t in tasks]
+    files = [dataset_path(t, variant, data_from, object_coords=object_coords, perturb=perturb, camera_size=camera_size)
+             for t in tasks]
     missing = [f.name for f in files if not f.exists()]
     if missing:
         found = sorted(p.name for p in Path(data_from).glob("*.hdf5")) or ["no .hdf5 files"]
         raise FileNotFoundError(f"--data-from {data_from} lacks {', '.join(missing)} (found: {', '.join(found)}); "
-                                "the file name carries the variant and --perturb, so pass the same ones as the "
+                                "the file name carries the variant, --perturb and --camera-size, so pass the same ones as the "
                                 "run that collected it, or drop --data-from to collect into OUT/data")
     return Path(data_from)
 
 
 def prepare_data(task: str, variant: str, episodes: int, out_dir: Path, *, workers: int = 2, seed: int = 0,
-                 encoder_id: str = "patch4", object_coords: bool = False, perturb: float = 0.0) -> Path:
-    """Collect ``episodes`` expert demonstrations (resumable) and build their feature cache.
+                 encoder_id: str | None = "patch4", object_coords: bool = False, perturb: float = 0.0,
+                 camera_size: int = DEFAULT_CAMERA_SIZE) -> Path:
+    """Collect ``episodes`` expert demonstrations (resumable) and build their feature cache
+    (none with ``encoder_id=None``: a policy that encodes pixels itself).
     ``object_coords``: also record the objects' agent-view pixel coordinates (for sam2act);
-    ``perturb``: DART-style execution noise (``remembench collect --perturb``)."""
+    ``perturb``: DART-style execution noise (``remembench collect --perturb``);
+    ``camera_size``: the square camera image side."""
     from remembench.collect import collect
 
     from .data.features import open_feature_cache
 
-    dataset = dataset_path(task, variant, out_dir, object_coords=object_coords, perturb=perturb)
+    dataset = dataset_path(task, variant, out_dir, object_coords=object_coords, perturb=perturb,
+                           camera_size=camera_size)
     collect(task, episodes, dataset, workers=workers, seed=seed, variant=variant, object_coords=object_coords,
-            perturb=perturb)
-    open_feature_cache(dataset, encoder_id, rebuild=True).close()  # reused while it matches
+            perturb=perturb, camera_size=camera_size)
+    if encoder_id is not None:
+        open_feature_cache(dataset, encoder_id, rebuild=True).close()  # reused while it matches
     return dataset
 
 
@@ -90,21 +99,35 @@ def recipe_name(recipe: str | Path) -> str:
     return path.name if path.resolve().parent == configs_dir() else str(path)
 
 
-def check_training(policies, recipe: str, overrides: list[str] = (), encoder_id: str = "patch4") -> list:
+def check_training(policies, recipe: str, overrides: list[str] = (), encoder_id: str | None = None) -> list:
     """Load the recipe with the overrides for every policy before any data is collected, so that a mistyped
     recipe, field or policy fails in seconds with the config's own message, not after the collection.
-    Returns the configs (with a placeholder data path)."""
-    return [run_config_for(policy, Path("check.hdf5"), Path("runs"), "check", recipe=recipe, overrides=overrides,
-                           encoder_id=encoder_id) for policy in policies]
+    Returns the configs (with a placeholder data path); ``encoder_id`` None keeps the recipe's."""
+    from .run_config import ConfigError
+
+    configs = [run_config_for(policy, Path("check.hdf5"), Path("runs"), "check", recipe=recipe, overrides=overrides,
+                              encoder_id=encoder_id) for policy in policies]
+    for cfg in configs:  # the data will be features exactly when an encoder id is set
+        vision = cfg.model.overrides.get("vision_encoder")
+        if cfg.data.encoder_id is None and vision is None:
+            raise ConfigError(f"recipe {recipe} sets no data.encoder_id, so the data would be pixels, but "
+                              f"{cfg.model.policy} reads cached features: pass --encoder (e.g. patch4) or use a "
+                              "recipe with model.vision_encoder (e.g. lite_switches_cnn)")
+        if cfg.data.encoder_id is not None and vision is not None:
+            raise ConfigError(f"data.encoder_id={cfg.data.encoder_id} gives cached features, but the recipe's "
+                              f"model.vision_encoder={vision!r} encodes pixels itself: drop --encoder, or add the "
+                              "override data.encoder_id=null")
+    return configs
 
 
 def run_config_for(policy: str, dataset: Path, runs_dir: Path, run_name: str, *, recipe: str = "quickstart.yaml",
-                   overrides: list[str] = (), encoder_id: str = "patch4", seed: int = 0):
-    """The RunConfig of one pipeline training run: the recipe file plus the pipeline's overrides."""
+                   overrides: list[str] = (), encoder_id: str | None = None, seed: int = 0):
+    """The RunConfig of one pipeline training run: the recipe file plus the pipeline's overrides
+    (``encoder_id`` None: the recipe's ``data.encoder_id``)."""
     from .run_config import RunConfig
 
     all_overrides = [f"name={run_name}", f"output_dir={runs_dir}", f"seed={seed}", f"model.policy={policy}",
-                     f"data.path={dataset}", f"data.encoder_id={encoder_id}", *overrides]
+                     f"data.path={dataset}", *([f"data.encoder_id={encoder_id}"] if encoder_id else []), *overrides]
     # prism-nomem keeps its registered n=1 on the same windows (run_config's memory-budget rule)
     return RunConfig.load(recipe_path(recipe), all_overrides)
 
@@ -185,7 +208,7 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
     """Closed-loop evaluation of a trained policy, or of several policy folders acting as one ensemble
     (their chunks combined by ``ensemble_reduce``); a finished evaluation with the same settings is
     read back instead of rerun, an interrupted one runs only its unfinished trials. Returns (RolloutResult.to_dict(), seconds)."""
-    from .evaluate import Checkpoint, evaluate_checkpoint, write_report
+    from .evaluate import Checkpoint, camera_size_for, evaluate_checkpoint, write_report
     from .evaluation.runner import RolloutConfig
 
     ensemble = isinstance(policy_dir, (list, tuple))
@@ -203,9 +226,9 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
         if saved.get("settings") == settings:
             return saved["tasks"][task], 0.0
     ckpts = [Checkpoint.load(p) for p in (policy_dir if ensemble else [policy_dir])]
-    for ckpt in ckpts:
+    for ckpt in ckpts:  # rendered at the size the training demonstrations had (evaluate.camera_size_for)
         ckpt.check_task(task)
-        ckpt.check_layout(task, variant, 128)
+        ckpt.check_layout(task, variant, camera_size_for(ckpts))
     cfg = RolloutConfig(task=task, variant=variant, trials=trials, seeds=eval_seeds, num_envs=num_envs,
                         video_trials=videos)
     # several checkpoints are checked to fit together there

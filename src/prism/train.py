@@ -130,7 +130,8 @@ BEST_POLICY = "policy_best_val"       # the run's policy with the lowest validat
 
 
 def training_data_info(cfg: RunConfig) -> dict[str, Any]:
-    """What the evaluator must know about the training data: memory stride and task names."""
+    """What the evaluator must know about the training data: memory stride, task names and the camera
+    image size the demonstrations were rendered at (the evaluator renders at the same size)."""
     info: dict[str, Any] = {"dataset": cfg.data.path, "memory_stride": cfg.data.memory_stride, "tasks": []}
     path = Path(cfg.data.path)
     if path.is_file() and path.suffix in (".hdf5", ".h5"):
@@ -138,8 +139,11 @@ def training_data_info(cfg: RunConfig) -> dict[str, Any]:
 
         try:
             with DemoFile(path) as f:
-                task = (f.env_args.get("env_kwargs") or {}).get("task")
+                env_kwargs = f.env_args.get("env_kwargs") or {}
+                task = env_kwargs.get("task")
                 info["tasks"] = [str(task)] if task else []
+                if env_kwargs.get("render", True) and env_kwargs.get("camera_size"):
+                    info["camera_size"] = int(env_kwargs["camera_size"])
         except Exception:  # a foreign file without env_args: no task restriction recorded
             pass
     return info
