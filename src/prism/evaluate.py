@@ -268,7 +268,7 @@ def run(args: argparse.Namespace) -> int:
                             camera_size=camera_size)
         results.append(evaluate_checkpoint(ckpts, cfg, args.device, temporal_ensemble=args.temporal_ensemble,
                                            ensemble_reduce=args.ensemble, journal=trial_journal(args.json, t)))
-    extra = {"temporal_ensemble": args.temporal_ensemble}
+    extra = {"temporal_ensemble": args.temporal_ensemble, "camera_size": camera_size}
     if ensemble:
         extra |= {"ensemble": [str(c.path) for c in ckpts], "ensemble_reduce": args.ensemble}
     name = ensemble_name(ckpts) if ensemble else ckpts[0].policy.name
