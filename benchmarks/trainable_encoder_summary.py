@@ -27,6 +27,7 @@ sys.path.insert(0, str(ROOT / "src"))
 from prism.evaluation.report import write_json  # noqa: E402
 
 ARMS = ("patch4", "cnn")
+FINAL_LOGS = 5  # the final training loss is the mean of the last five logged values (100 steps)
 ROLES = {1: "validation", 0: "test"}
 EVAL_DIR = re.compile(r"^(?P<task>[A-Za-z]+)-(?P<arm>[a-z0-9]+)-seed(?P<seed>\d+)(?:-(?P<tag>[a-z0-9]+))?$")
 
@@ -37,9 +38,9 @@ def training_row(run: Path) -> dict:
     if not metrics:
         raise ValueError(f"{run / 'metrics.jsonl'} is empty: the run has not logged a step yet")
     info = json.loads((run / "run_info.json").read_text())
-    last = metrics[-1]
-    return {"run": str(run), "parameters": info["parameters"], "steps": last["step"],
-            "final_loss": round(last["loss"], 4),
+    last = metrics[-FINAL_LOGS:]  # one logged batch alone is noisy
+    return {"run": str(run), "parameters": info["parameters"], "steps": last[-1]["step"],
+            "final_loss": round(statistics.mean(m["loss"] for m in last), 4),
             "timesteps_per_s": round(statistics.median(m["timesteps_per_s"] for m in metrics), 1)}
 
 
@@ -79,7 +80,8 @@ def _cell(evals: list[dict], role: str) -> str:
 
 
 def markdown(cells: list[dict]) -> str:
-    lines = ["| task | encoder | validation (seed 1) | test (seed 0) | final training loss | supervised timesteps/s |",
+    lines = ["| task | encoder | validation (seed 1) | test (seed 0) | final training loss (last 100 steps) | "
+             "supervised timesteps/s |",
              "|---|---|---|---|---|---|"]
     for c in cells:
         lines.append(f"| {c['task']} | {c['arm']} | {_cell(c['evaluations'], 'validation')} | "

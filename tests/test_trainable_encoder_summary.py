@@ -37,7 +37,7 @@ def _eval(root: Path, name: str, task: str, successes: int, trials: int = 20) ->
 
 def test_pairs_runs_with_their_validation_and_test_evaluations(tmp_path):
     _run(tmp_path, "RetrieveFruit-patch4", [0.3, 0.1], [900, 1000])
-    _run(tmp_path, "RetrieveFruit-cnn", [0.4, 0.2, 0.09], [200, 220, 210], parameters=5000)
+    _run(tmp_path, "RetrieveFruit-cnn", [0.9, 0.4, 0.2, 0.1, 0.1, 0.2], [200, 220, 210, 200, 230, 220], parameters=5000)
     _run(tmp_path, "scratch", [0.5], [1])  # not <Task>-<arm>: ignored
     _eval(tmp_path, "RetrieveFruit-patch4-seed1", "RetrieveFruit", 10)
     _eval(tmp_path, "RetrieveFruit-patch4-seed0", "RetrieveFruit", 7)
@@ -49,13 +49,14 @@ def test_pairs_runs_with_their_validation_and_test_evaluations(tmp_path):
     cells = {(c["task"], c["arm"]): c for c in data["cells"]}
     assert set(cells) == {("RetrieveFruit", "patch4"), ("RetrieveFruit", "cnn")}
     cnn = cells["RetrieveFruit", "cnn"]
-    assert (cnn["parameters"], cnn["steps"], cnn["final_loss"], cnn["timesteps_per_s"]) == (5000, 60, 0.09, 210)
+    # the final loss is the mean of the last five logged values, without the first
+    assert (cnn["parameters"], cnn["steps"], cnn["final_loss"], cnn["timesteps_per_s"]) == (5000, 120, 0.2, 215)
     assert [(e["role"], e["successes"]) for e in cnn["evaluations"]] == [("validation", 4)]
     patch4 = cells["RetrieveFruit", "patch4"]["evaluations"]
     assert sorted((e["eval_seed"], e["tag"] or "", e["successes"]) for e in patch4) == [(0, "", 7), (0, "px128", 9),
                                                                                          (1, "", 10)]
     md = data["markdown"]
-    assert "| RetrieveFruit | patch4 | 0.50 (10/20) | 0.35 (7/20) | 0.100 | 950 |" in md
+    assert "| RetrieveFruit | patch4 | 0.50 (10/20) | 0.35 (7/20) | 0.200 | 950 |" in md
     assert "| RetrieveFruit | cnn | 0.20 (4/20) | not run |" in md
 
 
