@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 
+from _benchmark_helpers import load_benchmark
 from _remembench_helpers import cached_env
 
-spec = importlib.util.spec_from_file_location(
-    "probe_cue_legibility", Path(__file__).parents[1] / "benchmarks" / "probe_cue_legibility.py")
-probe = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(probe)
+probe = load_benchmark("probe_cue_legibility")
 
 TASK = "RetrieveFruit"
 SEED = 123
@@ -104,10 +100,7 @@ def test_retrieveoil_layout_probe_reads_a_painted_layout(tmp_path):
     """The frame-level RetrieveOil probe: a layout written into the pixels is read on held-out demos."""
     from _features_helpers import write_demo_file
 
-    spec2 = importlib.util.spec_from_file_location(
-        "probe_retrieveoil_layout", Path(__file__).parents[1] / "benchmarks" / "probe_retrieveoil_layout.py")
-    layout_probe = importlib.util.module_from_spec(spec2)
-    spec2.loader.exec_module(layout_probe)
+    layout_probe = load_benchmark("probe_retrieveoil_layout")
     path = write_demo_file(tmp_path / "ro.hdf5", lengths=(20,) * 15, image_size=16)
     rng = np.random.default_rng(0)
     with h5py.File(path, "r+") as f:

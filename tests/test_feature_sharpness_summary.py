@@ -3,21 +3,18 @@ set beside the committed patch4 cells."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
+from _benchmark_helpers import load_benchmark
+
 ROOT = Path(__file__).parents[1]
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("feature_sharpness_summary",
-                                                  ROOT / "benchmarks" / "feature_sharpness_summary.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("feature_sharpness_summary")
 
 
 def _trial(eval_seed: int, i: int, success: bool) -> dict:

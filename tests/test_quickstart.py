@@ -53,11 +53,9 @@ def test_quickstart_smoke_end_to_end(tmp_path):
     assert list((out / "eval" / "prism" / "videos").glob("*.mp4"))
     assert (out / "gate_trace.png").exists()
     # the failure tracer rolls one trial of the trained policy and reports fixture states
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("trace_rollout", Path(__file__).parents[1] / "benchmarks" /
-                                                  "trace_rollout.py")
-    tracer = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tracer)
+    from _benchmark_helpers import load_benchmark
+
+    tracer = load_benchmark("trace_rollout")
     tr = tracer.trace(str(out / "runs" / "prism" / "policy"), "CookMeat", 1_000_000, every=10, horizon=30)
     assert tr["steps"] <= 30 and [r["step"] for r in tr["trace"]][:3] == [10, 20, 30]
     assert tr["trace"][0]["fixtures"] and len(tr["trace"][0]["eef"]) == 3

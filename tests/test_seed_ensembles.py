@@ -101,14 +101,9 @@ def test_merged_grids_carry_their_ensembles_and_refuse_a_second_of_the_same_pair
 
 
 def _load_summary_script():
-    import importlib.util
-    from pathlib import Path
+    from _benchmark_helpers import load_benchmark
 
-    spec = importlib.util.spec_from_file_location(
-        "seed_ensembles_summary", Path(__file__).parents[1] / "benchmarks" / "seed_ensembles_summary.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("seed_ensembles_summary")
 
 
 def _eval_json(path, task, k, milestones=None):

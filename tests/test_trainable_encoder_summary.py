@@ -2,21 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).parents[1]
+from _benchmark_helpers import load_benchmark
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("trainable_encoder_summary",
-                                                  ROOT / "benchmarks" / "trainable_encoder_summary.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("trainable_encoder_summary")
 
 
 def _run(root: Path, name: str, losses: list[float], speeds: list[float], parameters: int = 1000) -> None:

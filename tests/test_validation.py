@@ -195,12 +195,9 @@ def test_two_gloo_processes_validate_like_one(tmp_path, demos):
 
 
 def test_validation_loss_study_scores_every_kept_checkpoint_on_another_file(tmp_path, demos):
-    import importlib.util
+    from _benchmark_helpers import load_benchmark
 
-    spec = importlib.util.spec_from_file_location(
-        "validation_loss_study", Path(__file__).parents[1] / "benchmarks" / "validation_loss_study.py")
-    study = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(study)
+    study = load_benchmark("validation_loss_study")
 
     cfg = _with(_config(tmp_path, demos), data={"val_demos": 0}, train={"max_steps": 6})
     policy_dir = train(cfg)
