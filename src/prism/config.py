@@ -41,7 +41,7 @@ class PolicyConfig:
                          "cnn" / "vit": the policy encodes ``observation.images.*`` itself
       image_size         square image side for a trainable vision encoder
       cnn_width          channels of the "cnn" encoder's first stage (doubled at stages 2 and 3);
-                         its cost grows with the square: 16 trains ~2x faster than 32 on a CPU
+                         its cost grows about with the square of the width
       use_language       whether the policy reads the ``task`` instruction
       language           "step": the instruction embedding is added to every step's proprio
                          token (default: attention stays purely relative in time);

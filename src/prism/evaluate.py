@@ -147,9 +147,9 @@ def camera_size_for(ckpts: list[Checkpoint], requested: int | None = None) -> in
         return trained.pop() if trained else DEFAULT_CAMERA_SIZE
     size = needed.pop()
     if requested is not None and requested != size:
-        path = next(c.path for c in ckpts if c.image_size == size)
-        raise EvaluationError(f"checkpoint {path} encodes {size}x{size} camera images itself "
-                              f"(vision_encoder={ckpts[0].policy.config.vision_encoder!r}), not {requested}x{requested}; "
+        pixel = next(c for c in ckpts if c.image_size == size)
+        raise EvaluationError(f"checkpoint {pixel.path} encodes {size}x{size} camera images itself "
+                              f"(vision_encoder={pixel.policy.config.vision_encoder!r}), not {requested}x{requested}; "
                               f"pass --camera-size {size} or leave it out")
     return size
 

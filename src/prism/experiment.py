@@ -317,7 +317,8 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
     data = {"task": task, "variant": variant, "policy": policy, "cells": cells, "memory_steps": memory,
             "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "collect_perturb": perturb, "encoder_id": encoder_id, "camera_size": camera_size,
-            "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint, "ensemble": ensemble, "ensembles": ensembles, "data_dir": str(data_dir)}
+            "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint, "ensemble": ensemble,
+            "ensembles": ensembles, "data_dir": str(data_dir)}
     if ensembles:
         data["markdown"] = scaling_ensemble_markdown(ensembles)
         print(data["markdown"])

@@ -17,6 +17,7 @@ import json
 from pathlib import Path
 
 from .evaluation.report import write_json
+from .evaluation.runner import DEFAULT_CAMERA_SIZE
 from .experiment import grid_tables
 from .seed_ensembles import ensemble_markdown
 from .seed_selection import select_training_seeds, selection_markdown
@@ -27,7 +28,7 @@ MUST_MATCH = ("variant", "episodes", "collect_perturb", "encoder_id", "camera_si
 # how the policies were trained, as the grid states it (checked when a run is not on this machine)
 TRAINING = ("recipe", "overrides")
 # settings that older grids did not record yet, and what they always were then
-_DEFAULTS = {"encoder_id": "patch4", "camera_size": 128, "temporal_ensemble": None, "checkpoint": "final",
+_DEFAULTS = {"encoder_id": "patch4", "camera_size": DEFAULT_CAMERA_SIZE, "temporal_ensemble": None, "checkpoint": "final",
              "select_on": []}
 # run settings that name the run or follow from its task (data.text_encoder is compared as resolved,
 # the saved policy's, not as requested); train.py's RESUMABLE_CHANGES, which do not change a result, too

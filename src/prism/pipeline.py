@@ -108,7 +108,7 @@ def check_training(policies, recipe: str, overrides: list[str] = (), encoder_id:
     configs = [run_config_for(policy, Path("check.hdf5"), Path("runs"), "check", recipe=recipe, overrides=overrides,
                               encoder_id=encoder_id) for policy in policies]
     for cfg in configs:  # the data will be features exactly when an encoder id is set
-        vision = cfg.model.overrides.get("vision_encoder")
+        vision = cfg.model.policy_config().vision_encoder  # the registered policy's, unless overridden
         if cfg.data.encoder_id is None and vision is None:
             raise ConfigError(f"recipe {recipe} sets no data.encoder_id, so the data would be pixels, but "
                               f"{cfg.model.policy} reads cached features: pass --encoder (e.g. patch4) or use a "
@@ -127,7 +127,7 @@ def run_config_for(policy: str, dataset: Path, runs_dir: Path, run_name: str, *,
     from .run_config import RunConfig
 
     all_overrides = [f"name={run_name}", f"output_dir={runs_dir}", f"seed={seed}", f"model.policy={policy}",
-                     f"data.path={dataset}", *([f"data.encoder_id={encoder_id}"] if encoder_id else []), *overrides]
+                     f"data.path={dataset}", *([f"data.encoder_id={encoder_id}"] if encoder_id is not None else []), *overrides]
     # prism-nomem keeps its registered n=1 on the same windows (run_config's memory-budget rule)
     return RunConfig.load(recipe_path(recipe), all_overrides)
 
@@ -226,9 +226,10 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
         if saved.get("settings") == settings:
             return saved["tasks"][task], 0.0
     ckpts = [Checkpoint.load(p) for p in (policy_dir if ensemble else [policy_dir])]
-    for ckpt in ckpts:  # rendered at the size the training demonstrations had (evaluate.camera_size_for)
+    camera_size = camera_size_for(ckpts)  # the size the training demonstrations had
+    for ckpt in ckpts:
         ckpt.check_task(task)
-        ckpt.check_layout(task, variant, camera_size_for(ckpts))
+        ckpt.check_layout(task, variant, camera_size)
     cfg = RolloutConfig(task=task, variant=variant, trials=trials, seeds=eval_seeds, num_envs=num_envs,
                         video_trials=videos)
     # several checkpoints are checked to fit together there
