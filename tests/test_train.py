@@ -735,6 +735,17 @@ def test_trains_on_a_tiny_hdf5_file_through_history_dataset(tmp_path):
     assert policy.config.vision_encoder == "cnn" and policy.config.image_size == 8
 
 
+def test_the_features_or_pixels_rule_names_both_fixes():
+    from prism.train import check_visual_inputs
+
+    check_visual_inputs(True, None, "prism", "patch4")  # features for a feature policy
+    check_visual_inputs(False, "cnn", "prism", None)  # pixels for a policy that encodes them
+    with pytest.raises(ConfigError, match=r"data\.encoder_id=patch4 gives cached features.*'cnn'.*drop --encoder"):
+        check_visual_inputs(True, "cnn", "prism", "patch4")
+    with pytest.raises(ConfigError, match=r"prism-nomem reads cached features.*--encoder patch4.*vision_encoder=cnn"):
+        check_visual_inputs(False, None, "prism-nomem", None)
+
+
 def test_normalize_language_takes_the_training_instructions_statistics(tmp_path):
     from prism.data.sampler import HistoryDataset
 

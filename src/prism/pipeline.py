@@ -103,20 +103,13 @@ def check_training(policies, recipe: str, overrides: list[str] = (), encoder_id:
     """Load the recipe with the overrides for every policy before any data is collected, so that a mistyped
     recipe, field or policy fails in seconds with the config's own message, not after the collection.
     Returns the configs (with a placeholder data path); ``encoder_id`` None keeps the recipe's."""
-    from .run_config import ConfigError
+    from .train import check_visual_inputs
 
     configs = [run_config_for(policy, Path("check.hdf5"), Path("runs"), "check", recipe=recipe, overrides=overrides,
                               encoder_id=encoder_id) for policy in policies]
     for cfg in configs:  # the data will be features exactly when an encoder id is set
         vision = cfg.model.policy_config().vision_encoder  # the registered policy's, unless overridden
-        if cfg.data.encoder_id is None and vision is None:
-            raise ConfigError(f"recipe {recipe} sets no data.encoder_id, so the data would be pixels, but "
-                              f"{cfg.model.policy} reads cached features: pass --encoder (e.g. patch4) or use a "
-                              "recipe with model.vision_encoder (e.g. lite_switches_cnn)")
-        if cfg.data.encoder_id is not None and vision is not None:
-            raise ConfigError(f"data.encoder_id={cfg.data.encoder_id} gives cached features, but the recipe's "
-                              f"model.vision_encoder={vision!r} encodes pixels itself: drop --encoder, or add the "
-                              "override data.encoder_id=null")
+        check_visual_inputs(cfg.data.encoder_id is not None, vision, cfg.model.policy, cfg.data.encoder_id)
     return configs
 
 

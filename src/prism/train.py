@@ -209,17 +209,19 @@ def coordinate_layout(policy: str, layout: dict[str, Any]) -> dict[str, Any]:
     return layout if reads else {k: v for k, v in layout.items() if k != "num_objects"}
 
 
-def check_visual_inputs(layout: Mapping[str, Any], vision_encoder: str | None) -> None:
-    """Cached features need a policy without a vision encoder; pixels need one. Fail before training."""
-    if not layout.get("cameras"):
-        return
-    features = "tokens_per_camera" in layout
+def check_visual_inputs(features: bool, vision_encoder: str | None, policy: str,
+                        encoder_id: str | None = None) -> None:
+    """The one features-vs-pixels rule: cached features need a policy without a vision encoder, pixels
+    need one. ``prism experiment`` checks it on the recipe before collecting, ``prism train`` on the
+    dataset's layout before training."""
     if features and vision_encoder is not None:
-        raise ConfigError(f"the data yields cached features (data.encoder_id is set) but model.vision_encoder="
-                          f"{vision_encoder!r} expects pixels; drop model.vision_encoder or set data.encoder_id=null")
+        raise ConfigError(f"data.encoder_id={encoder_id} gives cached features, but model.vision_encoder="
+                          f"{vision_encoder!r} encodes pixels itself: set data.encoder_id=null (prism experiment: "
+                          "drop --encoder) or drop model.vision_encoder")
     if not features and vision_encoder is None:
-        raise ConfigError("the data yields images (data.encoder_id is null) but the policy reads cached features; "
-                          "set data.encoder_id (e.g. patch16) or model.vision_encoder=cnn")
+        raise ConfigError(f"data.encoder_id is null, so the data are pixels, but {policy} reads cached features: "
+                          "set data.encoder_id (e.g. patch4; prism experiment: --encoder patch4) or "
+                          "model.vision_encoder=cnn (e.g. the lite_switches_cnn recipe)")
 
 
 def layout_mismatch(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
@@ -301,7 +303,9 @@ class Trainer:
                 raise ConfigError(f"the {len(self.val_demos)} held-out demos give {len(self.val_dataset)} windows, "
                                   f"fewer than the {self.dist.world_size} processes; raise data.val_demos")
         policy_cfg = cfg.model.policy_config(**self.policy_kwargs)
-        check_visual_inputs(layout, policy_cfg.vision_encoder)
+        if layout.get("cameras"):  # state-only data has nothing to encode
+            check_visual_inputs("tokens_per_camera" in layout, policy_cfg.vision_encoder, cfg.model.policy,
+                                cfg.data.encoder_id)
 
         torch.manual_seed(cfg.seed)  # identical initial weights on every rank
         self.policy = make_policy(cfg.model.policy, **{**self.policy_kwargs, **cfg.model.overrides})
