@@ -735,6 +735,29 @@ def test_trains_on_a_tiny_hdf5_file_through_history_dataset(tmp_path):
     assert policy.config.vision_encoder == "cnn" and policy.config.image_size == 8
 
 
+def test_a_finished_run_run_again_leaves_its_folder_alone_and_restores_a_lost_policy(tmp_path, capsys):
+    demos = _write_tiny_demos(tmp_path / "demos.hdf5")
+    cfg = RunConfig.from_dict({
+        "name": "done", "output_dir": str(tmp_path / "runs"),
+        "model": {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32, "memory_steps": 4},
+        "data": {"path": str(demos), "encoder_id": "patch4", "memory_stride": 2, "chunk_size": 3, "text_dim": 32},
+        "train": {"max_steps": 3, "batch_size": 4, "warmup_steps": 1, "checkpoint_every": 3, "progress": False,
+                  "tensorboard": False, "device": "cpu"}})
+    policy_dir = train(cfg)
+    files = [policy_dir / "model.safetensors", policy_dir / "config.json", cfg.run_dir / "config.yaml",
+             cfg.run_dir / "run_info.json"]
+    stamps = [f.stat().st_mtime_ns for f in files]
+    weights = load_file(policy_dir / "model.safetensors")
+    capsys.readouterr()
+    assert train(cfg) == policy_dir  # e.g. a resumed grid: nothing rewritten that an evaluation may be reading
+    assert [f.stat().st_mtime_ns for f in files] == stamps
+    assert "already complete (3/3 steps) ->" in capsys.readouterr().out
+    shutil.rmtree(policy_dir)  # a policy folder lost after the run finished comes back from the last checkpoint
+    assert train(cfg) == policy_dir and "policy folder written again" in capsys.readouterr().out
+    again = load_file(policy_dir / "model.safetensors")
+    assert weights.keys() == again.keys() and all(torch.equal(weights[k], again[k]) for k in weights)
+
+
 def test_the_features_or_pixels_rule_names_both_fixes():
     from prism.train import check_visual_inputs
 

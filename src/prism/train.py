@@ -504,6 +504,15 @@ class Trainer:
                     raise ConfigError(f"{run_dir} was started with another config; resuming would mix two runs. "
                                       f"Changed: {'; '.join(changes)}. Use another name or --overwrite")
             self.load(last)
+        policy_dir = run_dir / "policy"
+        if (last is not None and self.state.step >= self.total_steps and _is_policy_folder(policy_dir)
+                and (run_dir / "config.yaml").is_file()):
+            # finished before: leave its policy, config and run info as they are (an evaluation may be reading them)
+            if self.dist.is_main:
+                print(f"[prism train] {cfg.name}: already complete ({self.state.step}/{self.total_steps} steps) "
+                      f"-> {policy_dir}", flush=True)
+            barrier(self.dist)
+            return policy_dir
         if self.dist.is_main:
             run_dir.mkdir(parents=True, exist_ok=True)
             (run_dir / "config.yaml").write_text(cfg.to_yaml())
@@ -570,14 +579,13 @@ class Trainer:
                 bar.close()
             log.close()
         seconds = time.perf_counter() - t0
-        policy_dir = run_dir / "policy"
         if self.dist.is_main:
             self._save_final(policy_dir)
             done = self.state.step - start_step
             loss = last_metrics.get("loss", float("nan"))
-            if done == 0:
-                print(f"[prism train] {cfg.name}: already complete ({self.state.step}/{self.total_steps} steps) "
-                      f"-> {policy_dir}", flush=True)
+            if done == 0:  # finished, but its policy folder was missing or cut short: written again
+                print(f"[prism train] {cfg.name}: already complete ({self.state.step}/{self.total_steps} steps); "
+                      f"policy folder written again -> {policy_dir}", flush=True)
             else:
                 print(f"[prism train] {cfg.name}: {done} steps ({self.state.step}/{self.total_steps}) in {seconds:.1f} s, "
                       f"final loss {loss:.4f}, {total_timesteps / max(seconds, 1e-9):.0f} supervised timesteps/s "
@@ -675,6 +683,11 @@ class Trainer:
                 "validation_demos": list(self.val_demos),
                 "validation_windows": len(self.val_dataset) if self.val_dataset is not None else 0}
         (run_dir / "run_info.json").write_text(json.dumps(info, indent=2, sort_keys=True, default=str))
+
+
+def _is_policy_folder(path: Path) -> bool:
+    """A policy folder a finished save left (written aside and renamed, so present means whole)."""
+    return (path / "config.json").is_file() and (path / "model.safetensors").is_file()
 
 
 class TrainingStopped(RuntimeError):
