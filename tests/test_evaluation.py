@@ -68,7 +68,18 @@ def test_memory_policy_succeeds_and_memoryless_is_at_chance():
     nomem = run_rollouts(PolicyAgent(CueMemoryPolicy(False), adapter, memory_stride=1), cfg(trials=8), progress=False)
     # the memoryless policy guesses +1 at the decision step: succeeds exactly when the cue was +1
     assert 0.0 < nomem.success_rate < 1.0
-    assert len(mem.videos) == 1 and mem.videos[0][0].shape == (8, 8, 3)
+    assert list(mem.videos) == [EVAL_SEED_BASE] and mem.videos[EVAL_SEED_BASE][0].shape == (8, 8, 3)
+
+
+def test_videos_are_named_by_their_trial_and_outcome(tmp_path):
+    from prism.evaluation.report import write_videos
+
+    nomem = run_rollouts(PolicyAgent(CueMemoryPolicy(False), adapter, memory_stride=1),
+                         cfg(trials=4, seeds=(1,), video_trials=4), progress=False)
+    names = sorted(p.name for p in write_videos(nomem, tmp_path))
+    expected = sorted(f"FakeCue-lite-{nomem.agent}-seed1-trial{i}-{'success' if t.success else 'failure'}.mp4"
+                      for i, t in enumerate(nomem.trials))
+    assert names == expected and {"success", "failure"} <= {n.rsplit("-", 1)[1][:-4] for n in names}
 
 
 def test_chunks_execute_memory_stride_actions_per_call():

@@ -9,7 +9,7 @@ from typing import Iterable
 
 import numpy as np
 
-from .runner import RolloutResult
+from .runner import EVAL_SEED_BASE, EVAL_SEED_STRIDE, RolloutResult, eval_seed_of
 
 
 def category_table(results: Iterable[RolloutResult], categories: dict[str, str]) -> dict[str, dict]:
@@ -70,11 +70,16 @@ def write_videos(result: RolloutResult, folder: Path, fps: int = 20) -> list[Pat
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    outcome = {t.seed: "error" if t.error is not None else "success" if t.success else "failure"
+               for t in result.trials}
     paths = []
-    for i, frames in enumerate(result.videos):
+    for seed, frames in result.videos.items():
         if not frames:
             continue
-        p = folder / f"{result.task}-{result.variant}-{result.agent}-trial{i}.mp4"
+        # named by the trial (its evaluation seed, and index within it) and how it ended
+        trial = (seed - EVAL_SEED_BASE) % EVAL_SEED_STRIDE
+        name = f"{result.task}-{result.variant}-{result.agent}-seed{eval_seed_of(seed)}-trial{trial}"
+        p = folder / f"{name}-{outcome.get(seed, 'unfinished')}.mp4"
         imageio.mimsave(p, [np.asarray(f) for f in frames], fps=fps, macro_block_size=1)
         paths.append(p)
     return paths

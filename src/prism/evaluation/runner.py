@@ -81,7 +81,7 @@ class RolloutResult:
     variant: str
     agent: str
     trials: list[TrialResult]
-    videos: list[list[np.ndarray]] = field(default_factory=list, repr=False)
+    videos: dict[int, list[np.ndarray]] = field(default_factory=dict, repr=False)  # trial seed -> frames
     gate_trace: list[float] = field(default_factory=list)
 
     @property
@@ -164,15 +164,15 @@ def run_rollouts(agent: PolicyAgent | ExpertAgent, cfg: RolloutConfig, progress:
     ``journal`` (a ``prism.evaluation.journal.TrialJournal``): every finished trial is written down
     there, and the trials it already holds are not run again, so an interrupted evaluation resumes.
     The remaining trials run in the same waves as they would have (a journal records whole waves), so
-    on one machine a resumed evaluation gives the uninterrupted one's trials; its videos show the
-    first trials run in the last sitting."""
+    on one machine a resumed evaluation gives the uninterrupted one's trials; its videos (keyed by
+    trial seed) are of the first trials run in the last sitting."""
     kwargs = {"camera_size": cfg.camera_size or DEFAULT_CAMERA_SIZE, **cfg.env_kwargs}
     spec = EnvSpec(cfg.env_id, kwargs, expert=getattr(agent, "expert_kwargs", None))
     seeds = cfg.trial_seeds()
     done, gate_trace = journal.load() if journal is not None else ({}, [])
     results: dict[int, TrialResult] = {s: done[s] for s in seeds if s in done}
     queue = [(seed, 1) for seed in seeds if seed not in results]
-    videos: list[list[np.ndarray]] = []
+    videos: dict[int, list[np.ndarray]] = {}
     bar = tqdm(total=len(seeds), initial=len(results), desc=f"eval {cfg.task}-{cfg.variant}",
                disable=not progress, leave=False)
     own_pool = pool is None
@@ -191,7 +191,7 @@ def run_rollouts(agent: PolicyAgent | ExpertAgent, cfg: RolloutConfig, progress:
                     journal.add_trial(res)
                 bar.update(1)
                 if frames and len(videos) < cfg.video_trials:
-                    videos.append(frames)
+                    videos[seed] = frames
             if not gate_trace and outcome["gate_trace"]:
                 gate_trace = outcome["gate_trace"]
                 if journal is not None:
