@@ -116,6 +116,10 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
                           "config.json").read_text())
         assert cfg["config"]["memory_steps"] == c["n"]  # each cell really trained its own memory budget
     assert (out / "scaling.png").stat().st_size > 0
+    table = (out / "table.md").read_text().splitlines()  # memory stride 4 (the quickstart recipe), 20 Hz
+    assert table == data["markdown"].splitlines() and len(table) == 4
+    assert table[2].startswith(f"| 1 | 4 control steps (0.2 s) | {data['cells'][0]['success']:.2f} (")
+    assert table[3].startswith("| 4 | 16 control steps (0.8 s) |") and "burner_on" in table[3]
     with pytest.raises(ValueError, match="exceeds the training windows"):
         main(["experiment", "scaling", "--task", "CookMeat", "--n", "16", "--episodes", "2", "--trials", "1",
               "--encoder", "patch4", "--perturb", "0.1", "--out", str(out), *toy])
@@ -131,7 +135,10 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     assert data["ensembles"][0]["checkpoints"] == [c["checkpoint"] for c in data["cells"]]
     saved = json.loads((out / "ensembles" / "CookMeat-lite-prism-n1-seeds0-1-mean" / "eval.json").read_text())
     assert saved["settings"]["checkpoint"] == data["ensembles"][0]["checkpoints"]
-    assert data["markdown"].splitlines()[2].startswith("| 1 | ")
+    table = data["markdown"].splitlines()
+    assert table[2].startswith("| 1 | 4 control steps (0.2 s) |") and "; seeds 0: " in table[2]
+    assert table[table.index("| memory n | ensemble of the seeds | mean seed | best seed (picked on test) |") + 2] \
+        .startswith("| 1 | ")
 
     # --data-from: a second experiment trains on the first one's demonstrations, untouched
     demo_file = out / "data" / "CookMeat-lite-perturb0.1.hdf5"

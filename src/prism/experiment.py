@@ -319,12 +319,41 @@ def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism
             "collect_perturb": perturb, "encoder_id": encoder_id, "camera_size": camera_size,
             "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint, "ensemble": ensemble,
             "ensembles": ensembles, "data_dir": str(data_dir)}
+    md = scaling_markdown(cells, checked.data.memory_stride)
     if ensembles:
-        data["markdown"] = scaling_ensemble_markdown(ensembles)
-        print(data["markdown"])
+        md += f"\nThe training seeds' policies acting as one ({ensemble} of their chunks):\n\n" + \
+              scaling_ensemble_markdown(ensembles)
+    data["markdown"] = md
+    (out / "table.md").write_text(md)
+    print(md)
     write_json(out / "results.json", data)
     plot_scaling(cells, out / "scaling.png", f"{policy} on {task}-{variant}", ensembles)
     return data
+
+
+def scaling_markdown(cells: list[dict], memory_stride: int) -> str:
+    """Success per memory budget n, pooled over training seeds (each seed's too where several), with
+    the history n spans, how many trials reached the decision, and where they stopped."""
+    from remembench.tasks.base import CONTROL_FREQ
+
+    lines = ["| memory n | history | success | reached the decision | trials reaching each milestone |",
+             "|---|---|---|---|---|"]
+    for n in sorted({c["n"] for c in cells}):
+        mine = [c for c in cells if c["n"] == n]
+        trials, successes = sum(c["trials"] for c in mine), sum(c["successes"] for c in mine)
+        success = f"{successes / max(trials, 1):.2f} ({successes}/{trials})"
+        if len(mine) > 1:
+            success += "; seeds " + ", ".join(f"{c['seed']}: {c['success']:.2f}" for c in mine)
+        reached = [c.get("reached_decision") for c in mine]
+        reached = f"{sum(reached)}/{trials}" if None not in reached else "–"
+        milestones: dict[str, int] = {}
+        for c in mine:
+            for name, k in (c.get("milestones") or {}).items():
+                milestones[name] = milestones.get(name, 0) + k
+        steps = n * memory_stride
+        lines.append(f"| {n} | {steps} control steps ({steps / CONTROL_FREQ:.1f} s) | {success} | {reached} | "
+                     + (", ".join(f"{name} {k}" for name, k in milestones.items()) or "–") + " |")
+    return "\n".join(lines) + "\n"
 
 
 def scaling_ensemble_markdown(rows: list[dict]) -> str:
