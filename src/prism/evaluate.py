@@ -222,7 +222,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", type=Path, required=True, help="results file")
     p.add_argument("--out", type=Path, help="folder for videos, plots and results.md (default: beside --json)")
     p.add_argument("--num-envs", type=int, default=2, help="parallel environment processes")
-    p.add_argument("--videos", type=int, default=2, help="trials per task saved as MP4 (videos/<task>-<variant>-<agent>-seed<S>-trial<i>-<success|failure>.mp4)")
+    p.add_argument("--videos", type=int, default=2,
+                   help="trials per task saved as MP4 (videos/<task>-<variant>-<agent>-seed<S>-trial<i>-<outcome>.mp4)")
     p.add_argument("--camera-size", type=int,
                    help=f"square camera image side (default: the size the checkpoint's training demonstrations were "
                         f"rendered at, where recorded, else {DEFAULT_CAMERA_SIZE}; a policy with its own vision "

@@ -346,10 +346,7 @@ def scaling_markdown(cells: list[dict], memory_stride: int) -> str:
             success += "; seeds " + ", ".join(f"{c['seed']}: {c['success']:.2f}" for c in mine)
         reached = [c.get("reached_decision") for c in mine]
         reached = f"{sum(reached)}/{trials}" if None not in reached else "–"
-        milestones: dict[str, int] = {}
-        for c in mine:
-            for name, k in (c.get("milestones") or {}).items():
-                milestones[name] = milestones.get(name, 0) + k
+        milestones = pooled_milestones(mine)[0]["milestones"]  # one policy and task in a scaling study
         steps = n * memory_stride
         lines.append(f"| {n} | {steps} control steps ({steps / CONTROL_FREQ:.1f} s) | {success} | {reached} | "
                      + (", ".join(f"{name} {k}" for name, k in milestones.items()) or "–") + " |")

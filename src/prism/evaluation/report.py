@@ -9,7 +9,7 @@ from typing import Iterable
 
 import numpy as np
 
-from .runner import EVAL_SEED_BASE, EVAL_SEED_STRIDE, RolloutResult, eval_seed_of
+from .runner import RolloutResult, eval_seed_of, trial_index_of
 
 
 def category_table(results: Iterable[RolloutResult], categories: dict[str, str]) -> dict[str, dict]:
@@ -77,8 +77,7 @@ def write_videos(result: RolloutResult, folder: Path, fps: int = 20) -> list[Pat
         if not frames:
             continue
         # named by the trial (its evaluation seed, and index within it) and how it ended
-        trial = (seed - EVAL_SEED_BASE) % EVAL_SEED_STRIDE
-        name = f"{result.task}-{result.variant}-{result.agent}-seed{eval_seed_of(seed)}-trial{trial}"
+        name = f"{result.task}-{result.variant}-{result.agent}-seed{eval_seed_of(seed)}-trial{trial_index_of(seed)}"
         p = folder / f"{name}-{outcome.get(seed, 'unfinished')}.mp4"
         imageio.mimsave(p, [np.asarray(f) for f in frames], fps=fps, macro_block_size=1)
         paths.append(p)

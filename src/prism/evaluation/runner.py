@@ -28,6 +28,11 @@ def eval_seed_of(trial_seed: int) -> int:
     return (trial_seed - EVAL_SEED_BASE) // EVAL_SEED_STRIDE
 
 
+def trial_index_of(trial_seed: int) -> int:
+    """Which trial of its evaluation seed ran on env seed ``trial_seed`` (0 for the first)."""
+    return (trial_seed - EVAL_SEED_BASE) % EVAL_SEED_STRIDE
+
+
 @dataclass
 class RolloutConfig:
     task: str
