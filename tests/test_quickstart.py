@@ -227,6 +227,17 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     a = load_file(str(reuse / "runs" / "CookMeat-lite-prism-seed0" / "policy" / "model.safetensors"))
     b = load_file(str(both / "runs" / "CookMeat-lite-prism-seed0" / "policy" / "model.safetensors"))
     assert all(torch.equal(a[k], b[k]) for k in a)  # trained in a child process, the same weights
+    # a policy whose weights changed under the same path is evaluated again, not read back
+    from prism.evaluation.journal import folder_fingerprint
+
+    policy = reuse / "runs" / "CookMeat-lite-prism-seed0" / "policy"
+    shutil.copy(chosen / "runs" / "CookMeat-lite-prism-seed1" / "policy" / "model.safetensors", policy)
+    assert main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2",
+                 "--trials", "1", "--perturb", "0.1", "--data-from", str(out / "data"), "--out", str(reuse),
+                 *toy]) == 0
+    assert json.loads((reuse / "results.json").read_text())["cells"][0]["seconds_eval"] > 0.0
+    saved = json.loads((reuse / "runs" / "CookMeat-lite-prism-seed0" / "eval" / "eval.json").read_text())
+    assert saved["settings"]["weights_sha256"] == folder_fingerprint(policy)
     # a folder without the file (here: another --perturb) is refused before any work starts
     with pytest.raises(FileNotFoundError, match="lacks CookMeat-lite-perturb0.2.hdf5"):
         main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2", "--perturb", "0.2",
@@ -235,6 +246,19 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
         main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2",
               "--data-from", str(tmp_path / "nowhere"), "--out", str(tmp_path / "bad"), *toy])
     assert not (tmp_path / "bad").exists()  # refused before anything is written
+
+
+def test_a_saved_evaluation_matches_only_the_same_settings_and_weights():
+    from prism.pipeline import _same_evaluation
+
+    now = {"checkpoint": "runs/a/policy", "task": "CookMeat", "trials": 20, "weights_sha256": "ab"}
+    assert _same_evaluation(dict(now), now)
+    assert not _same_evaluation(now | {"weights_sha256": "cd"}, now)  # retrained in place
+    assert not _same_evaluation(now | {"trials": 10}, now)
+    assert not _same_evaluation(None, now)
+    # saved before weights were fingerprinted: the rest decides, so an old grid resumes as it was
+    legacy = {k: v for k, v in now.items() if k != "weights_sha256"}
+    assert _same_evaluation(legacy, now) and not _same_evaluation(legacy | {"trials": 10}, now)
 
 
 def test_grid_trains_and_evaluates_a_pixel_policy_at_its_camera_size(tmp_path):

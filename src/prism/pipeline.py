@@ -195,6 +195,16 @@ def _last_logged_step(path: Path) -> int:
         return 0
 
 
+def _same_evaluation(saved: dict | None, settings: dict) -> bool:
+    """Whether a saved evaluation's settings are these. One saved before weights were fingerprinted
+    (no ``weights_sha256``) matches on the rest, so older grids resume without rerunning evaluations."""
+    if not isinstance(saved, dict):
+        return False
+    if "weights_sha256" not in saved:
+        settings = {k: v for k, v in settings.items() if k != "weights_sha256"}
+    return saved == settings
+
+
 def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | list[Path], eval_dir: Path, *,
                     trials: int = 20, eval_seeds: tuple[int, ...] = (0,), num_envs: int = 2, videos: int = 1,
                     temporal_ensemble: float | None = None, ensemble_reduce: str = "mean") -> tuple[dict, float]:
@@ -202,6 +212,7 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
     (their chunks combined by ``ensemble_reduce``); a finished evaluation with the same settings is
     read back instead of rerun, an interrupted one runs only its unfinished trials. Returns (RolloutResult.to_dict(), seconds)."""
     from .evaluate import Checkpoint, camera_size_for, evaluate_checkpoint, write_report
+    from .evaluation.journal import folder_fingerprint
     from .evaluation.runner import RolloutConfig
 
     ensemble = isinstance(policy_dir, (list, tuple))
@@ -213,11 +224,14 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
         settings["temporal_ensemble"] = temporal_ensemble
     if ensemble:
         settings["ensemble_reduce"] = ensemble_reduce
+    # the weights too: a policy retrained in place under the same path is another policy
+    prints = [folder_fingerprint(p) for p in (policy_dir if ensemble else [policy_dir])]
+    settings["weights_sha256"] = prints if ensemble else prints[0]
     t0 = time.perf_counter()
     if result_file.exists():
-        saved = json.loads(result_file.read_text())
-        if saved.get("settings") == settings:
-            return saved["tasks"][task], 0.0
+        saved = json.loads(result_file.read_text()).get("settings")
+        if _same_evaluation(saved, settings):
+            return json.loads(result_file.read_text())["tasks"][task], 0.0
     ckpts = [Checkpoint.load(p) for p in (policy_dir if ensemble else [policy_dir])]
     camera_size = camera_size_for(ckpts)  # the size the training demonstrations had
     for ckpt in ckpts:

@@ -1,0 +1,98 @@
+"""benchmarks/memory_stride_summary.py: evaluations sorted by what their checkpoints say, paired by task."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from _benchmark_helpers import load_benchmark
+from prism.evaluation.runner import RolloutConfig
+
+
+def _script():
+    return load_benchmark("memory_stride_summary")
+
+
+def _policy(root: Path, name: str, task: str, stride: int, seed: int = 0) -> Path:
+    run = root / "runs" / name
+    (run / "policy").mkdir(parents=True)
+    (run / "policy" / "training_data.json").write_text(json.dumps({"memory_stride": stride, "tasks": [task]}))
+    (run / "config.yaml").write_text(yaml.safe_dump({"name": name, "seed": seed}))
+    return run / "policy"
+
+
+def _report(path: Path, policy: Path, task: str, successes: int, eval_seeds=(1,), trials: int = 20) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    seeds = RolloutConfig(task=task, trials=trials, seeds=tuple(eval_seeds)).trial_seeds()
+    result = {"success": successes / trials, "successes": successes, "trials": trials, "reached_decision": trials,
+              "milestones": {"item_grasped": successes}, "seeds": seeds}
+    path.write_text(json.dumps({"policy": "prism", "checkpoint": str(policy), "tasks": {task: result}}))
+
+
+def test_pairs_strides_by_task_and_role_whichever_command_wrote_the_evaluation(tmp_path):
+    s4 = _policy(tmp_path / "g4", "RetrieveFruit-lite-prism-seed0", "RetrieveFruit", 4)
+    s8 = _policy(tmp_path / "g8", "RetrieveFruit-lite-prism-seed0", "RetrieveFruit", 8)
+    mb4 = _policy(tmp_path / "g4", "MicrowaveBreadsticks-lite-prism-seed0", "MicrowaveBreadsticks", 4)
+    # grid evaluations on validation seed 1, in the runs' own folders
+    _report(s4.parent / "eval" / "eval.json", s4, "RetrieveFruit", 12)
+    _report(s8.parent / "eval" / "eval.json", s8, "RetrieveFruit", 8)
+    _report(mb4.parent / "eval" / "eval.json", mb4, "MicrowaveBreadsticks", 10)  # no stride 8: not in the means
+    # prism eval --json on test seed 0, in another folder
+    _report(tmp_path / "t4" / "RetrieveFruit.json", s4, "RetrieveFruit", 10, eval_seeds=(0,))
+    _report(tmp_path / "t8" / "RetrieveFruit.json", s8, "RetrieveFruit", 6, eval_seeds=(0,))
+    (tmp_path / "t8" / "notes.json").write_text(json.dumps({"anything": 1}))  # not an evaluation: ignored
+    out = tmp_path / "summary.json"
+    folders = [str(tmp_path / f) for f in ("g4", "g8", "t4", "t8")]
+    assert _script().main([*folders, "--json", str(out), "--note", "machine=a test"]) == 0
+    data = json.loads(out.read_text())
+    assert data["machine"] == "a test"
+    cells = {(c["task"], c["memory_stride"]): c for c in data["cells"]}
+    assert set(cells) == {("RetrieveFruit", 4), ("RetrieveFruit", 8), ("MicrowaveBreadsticks", 4)}
+    rf4 = cells["RetrieveFruit", 4]
+    assert (rf4["validation"]["successes"], rf4["test"]["successes"], rf4["training_seed"]) == (12, 10, 0)
+    assert "test" not in cells["MicrowaveBreadsticks", 4]
+    assert data["paired_means"]["validation"] == {"tasks": ["RetrieveFruit"], "stride 8": 0.4, "stride 4": 0.6}
+    assert data["paired_means"]["test"] == {"tasks": ["RetrieveFruit"], "stride 8": 0.3, "stride 4": 0.5}
+    md = data["markdown"]
+    assert "| RetrieveFruit | 0.40 (8/20) | 0.60 (12/20) | 0.30 (6/20) | 0.50 (10/20) |" in md
+    assert "| MicrowaveBreadsticks | not run | 0.50 (10/20) | not run | not run |" in md
+    assert "| **mean over the tasks run at both strides** | **0.40** (1 tasks) | **0.60** (1 tasks) |" in md
+    # the stride is chosen per task on validation and reported on test
+    assert data["chosen_on_validation"]["tasks"] == [{"task": "RetrieveFruit", "stride": 4, "validation": 0.6,
+                                                      "test": 0.5, "test_stride_8": 0.3}]
+    assert "| RetrieveFruit | 4 | 0.60 | 0.50 | 0.30 |" in md
+
+
+def test_a_validation_tie_keeps_the_recipe_stride():
+    cells = [{"task": "CookMeat", "memory_stride": s, "validation": {"success": 0.25}, "test": {"success": t}}
+             for s, t in ((8, 0.3), (4, 0.6))]
+    choice = _script().chosen_on_validation(cells)
+    assert [(r["stride"], r["test"]) for r in choice["tasks"]] == [(8, 0.3)] and choice["test_mean"] == 0.3
+
+
+def test_pooled_seeds_duplicates_and_missing_runs_are_refused(tmp_path):
+    s4 = _policy(tmp_path / "g", "RetrieveFruit-lite-prism-seed0", "RetrieveFruit", 4)
+    _report(tmp_path / "e" / "pooled.json", s4, "RetrieveFruit", 12, eval_seeds=(0, 1))
+    with pytest.raises(ValueError, match="pools evaluation seeds"):
+        _script().summarize([tmp_path / "e"])
+    _report(tmp_path / "e" / "pooled.json", s4, "RetrieveFruit", 12)
+    _report(tmp_path / "e" / "again.json", s4, "RetrieveFruit", 11)
+    with pytest.raises(ValueError, match="two validation evaluations"):
+        _script().summarize([tmp_path / "e"])
+    _report(tmp_path / "lost" / "x.json", tmp_path / "elsewhere" / "policy", "RetrieveFruit", 1)
+    with pytest.raises(FileNotFoundError, match="has no training_data.json"):
+        _script().summarize([tmp_path / "lost"])
+    other = _policy(tmp_path / "g", "RetrieveFruit-lite-prism-seed1", "RetrieveFruit", 4, seed=1)
+    _report(tmp_path / "two" / "a.json", s4, "RetrieveFruit", 12)
+    _report(tmp_path / "two" / "b.json", other, "RetrieveFruit", 9)
+    with pytest.raises(ValueError, match="give the folders of one training seed"):
+        _script().summarize([tmp_path / "two"])
+    with pytest.raises(FileNotFoundError, match="no such folder"):
+        _script().summarize([tmp_path / "nowhere"])
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "cut.json").write_text('{"checkpoint": "a", "tas')
+    with pytest.raises(ValueError, match="not valid JSON"):
+        _script().summarize([tmp_path / "bad"])
