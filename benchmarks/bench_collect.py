@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 from prism.data.hdf5 import DemoFile
+from prism.evaluation.report import write_json
 from remembench.collect import collect
 
 
@@ -114,12 +115,10 @@ def main(argv: list[str] | None = None) -> int:
             report["target"] = row
             print(f"{args.check_episodes} demos of {args.check_task}: {row['wall_s'] / 60:.1f} min "
                   f"({'PASS' if row['passed'] else 'FAIL'}: target < {args.check_minutes:g} min)", flush=True)
-    text = json.dumps(report, indent=2)
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+        write_json(args.out, report)
     else:
-        print(text)
+        print(json.dumps(report, indent=2))
     return 0 if report["target"] is None or report["target"]["passed"] else 1
 
 

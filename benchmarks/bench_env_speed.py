@@ -22,6 +22,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+from prism.evaluation.report import write_json  # noqa: E402
+
 
 def pin_one_core() -> None:
     try:
@@ -102,8 +104,7 @@ def main(argv=None) -> int:
                     "pinned_one_core": not args.no_pin, "loadavg_before": load_before, "loadavg_after": os.getloadavg()},
     }
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2))
+        write_json(args.json, report)
     return 0
 
 

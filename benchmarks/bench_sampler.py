@@ -30,6 +30,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from prism.evaluation.report import write_json
+
 
 def write_synthetic(path: Path, demos: int, length: int, image_size: int, state_dim: int = 16,
                     action_dim: int = 11, seed: int = 0) -> Path:
@@ -152,10 +154,9 @@ def main(argv: list[str] | None = None) -> int:
         result["target_ratio"] = 10.0
         result["meets_target"] = result["ratio_sampler_to_train"] >= 10.0
     result["machine"]["loadavg_after"] = os.getloadavg()
-    text = json.dumps(result, indent=2)
-    print(text)
+    print(json.dumps(result, indent=2))
     if args.out:
-        Path(args.out).write_text(text)
+        write_json(Path(args.out), result)
     if tmp is not None:
         ds.close()
         tmp.cleanup()

@@ -15,7 +15,6 @@ records the load average before and after the run.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -25,6 +24,8 @@ from pathlib import Path
 
 import torch
 from torch.utils.data import Dataset, default_collate
+
+from prism.evaluation.report import write_json
 
 
 class RandomFeatureWindows(Dataset):
@@ -147,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
               "threads": torch.get_num_threads(), "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
               "results": results}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2))
+    write_json(args.out, report)
     print(f"wrote {args.out}")
     return 0
 

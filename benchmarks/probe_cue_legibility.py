@@ -33,6 +33,8 @@ import h5py
 import numpy as np
 import torch
 
+from prism.evaluation.report import write_json
+
 # Gaussian noise added to every feature before probing, as the certificate adds pixel noise: a
 # resting arm's sub-pixel jitter or a drawer closed a millimetre less is consistent across demos and
 # a noise-free linear probe on standardised features reads it, but it is far below what the
@@ -202,7 +204,7 @@ def main() -> None:
         print(f"{r['task']:<28s} control steps from the cue's last sight to the first decision: "
               f"{r['cue_to_decision_steps']}", flush=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"encoder_id": args.encoder, "results": results}, indent=2))
+    write_json(args.json, {"encoder_id": args.encoder, "results": results})
     print(f"wrote {args.json}")
 
 

@@ -25,6 +25,8 @@ import h5py
 import numpy as np
 import torch
 
+from prism.evaluation.report import write_json
+
 DURATION = re.compile(r"for (\d+(?:\.\d+)?) seconds")
 
 
@@ -97,8 +99,7 @@ def main() -> None:
               f"(largest per step {r['max_step_shift']:.4f}) "
               f"({r['pairs']} pairs)")
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"probe": "instruction_duration", "dataset": str(args.dataset),
-                                     "results": results}, indent=2))
+    write_json(args.json, {"probe": "instruction_duration", "dataset": str(args.dataset), "results": results})
     print(f"wrote {args.json}")
 
 

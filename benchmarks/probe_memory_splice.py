@@ -25,6 +25,8 @@ import h5py
 import numpy as np
 import torch
 
+from prism.evaluation.report import write_json
+
 LATERAL = 1  # action dim of the arm's y translation: the saucers sit at +-y
 
 
@@ -117,8 +119,8 @@ def main() -> None:
         print(f"{r['policy']:<12s} n={r['memory_steps']:<3d} own history -> true side {r['own_history_true_side']}/"
               f"{r['pairs']}; spliced opposite history -> follows it {r['spliced_history_follows_history']}/{r['pairs']}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"probe": "memory_splice", "dataset": str(args.dataset),
-                                     "first_demo": args.first_demo, "results": rows}, indent=2))
+    write_json(args.json, {"probe": "memory_splice", "dataset": str(args.dataset), "first_demo": args.first_demo,
+                           "results": rows})
     print(f"wrote {args.json}")
 
 

@@ -35,6 +35,8 @@ import h5py
 import numpy as np
 import torch
 
+from prism.evaluation.report import write_json
+
 
 def transitions(motion: np.ndarray, hold: float, move: float, min_hold: int) -> list[tuple[int, int]]:
     """(hold start, onset) of every hold -> move transition in a per-step motion trace."""
@@ -154,10 +156,10 @@ def main() -> None:
                 print(f"  {cond:<23s} {g:<22s} n={s['n']:<3d} early {s['early']:<3d} on the step {s['on_the_step']:<3d} "
                       f"one late {s['one_late']:<3d} later {s['later']:<3d} never {s['never']:<3d} mean {mean}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"probe": "action_onset", "dataset": str(args.dataset),
-                                     "thresholds": {"hold": args.hold, "move": args.move, "min_hold": args.min_hold,
-                                                    "dims": args.dims},
-                                     "results": results}, indent=2))
+    write_json(args.json, {"probe": "action_onset", "dataset": str(args.dataset),
+                           "thresholds": {"hold": args.hold, "move": args.move, "min_hold": args.min_hold,
+                                          "dims": args.dims},
+                           "results": results})
     print(f"wrote {args.json}")
 
 

@@ -20,6 +20,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from prism.evaluation.report import write_json
+
 _spec = importlib.util.spec_from_file_location("probe_cue_legibility", Path(__file__).with_name("probe_cue_legibility.py"))
 cue = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(cue)
@@ -70,7 +72,7 @@ def main() -> None:
     for view, accs in r["accuracy"].items():
         print(f"{view:<48s} " + "  ".join(f"{b}: {a:.2f}" for b, a in accs.items()) + f"  (chance {r['chance']:.2f})")
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(r, indent=2))
+    write_json(args.json, r)
     print(f"wrote {args.json}")
 
 

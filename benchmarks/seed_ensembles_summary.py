@@ -26,6 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
+from prism.evaluation.report import write_json  # noqa: E402
 from prism.seed_ensembles import ensemble_markdown, ensemble_row  # noqa: E402
 
 # the tasks whose members were evaluated one by one before the grid had --ensemble: where each
@@ -198,8 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     print(out["markdown"]["memoryless"])
     print(out["markdown"]["memory_margin"])
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=1) + "\n")
+        write_json(args.json, out)
         print(f"wrote {args.json}")
     return 0
 

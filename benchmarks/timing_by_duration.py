@@ -19,6 +19,8 @@ import json
 from collections import Counter
 from pathlib import Path
 
+from prism.evaluation.report import write_json
+
 EVENTS = {"CookMeat": ("duration_s", "off", "burner_off"), "CookMeatAndVegetable": ("add_delay_s", "add", "veg_added")}
 
 
@@ -68,8 +70,7 @@ def main() -> None:
             parts = ", ".join(f"{k}: " + " ".join(f"{o} {n}" for o, n in sorted(v.items())) for k, v in r["by_stated"].items())
             print(f"{path}  {task} {r['successes']}/{r['trials']}  {r['event']} by stated time -> {parts}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=2))
+        write_json(args.json, rows)
         print(f"wrote {args.json}")
 
 

@@ -11,10 +11,12 @@ position, the gripper opening, whether the step is a decision step, and every fi
 from __future__ import annotations
 
 import argparse
-import json
+from pathlib import Path
 
 import numpy as np
 import torch
+
+from prism.evaluation.report import write_json
 
 
 def trace(policy_dir: str, task: str, seed: int, variant: str = "lite", every: int = 20,
@@ -69,8 +71,7 @@ def main() -> None:
               f"{'decision ' if r['decision_step'] else ''}{fixtures}")
     print(f"success {out['success']} after {out['steps']} steps")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        write_json(Path(args.json), out)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from prism.evaluation.report import write_json
+
 
 def held_out_file(held_out_dir: Path, training_file: str) -> Path:
     """The held-out file of a run's task: the same file name in ``held_out_dir``."""
@@ -206,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
            f"{args.threads} torch thread(s)", "seconds": round(time.time() - start, 1), "runs": rows,
            "per_task": picks(rows), "notes": args.note}
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=1))
+    write_json(args.json, out)
     print(json.dumps(out["per_task"], indent=1))
     if args.plot is not None:
         plot(rows, args.plot)
