@@ -365,6 +365,13 @@ def test_train_writes_the_run_folder_and_learns(tmp_path):
     assert not list((run / "checkpoints").glob(".tmp_*"))
 
 
+def test_progress_reaches_a_log_file_too(tmp_path, capsys):
+    """Not a terminal (nohup, a batch job): the bar still says where the run is, at its start and end."""
+    train(tiny_config(tmp_path, train={"max_steps": 4, "progress": True}))
+    err = capsys.readouterr().err
+    assert "tiny" in err and "4/4" in err
+
+
 def test_init_from_starts_at_the_trained_weights(tmp_path):
     source = train(tiny_config(tmp_path, name="source", train={"max_steps": 3}))
     trainer = Trainer(tiny_config(tmp_path, name="finetune", train={"init_from": str(source.parent)}))

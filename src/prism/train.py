@@ -523,8 +523,9 @@ class Trainer:
         if self.dist.is_main and tc.progress:
             from tqdm import tqdm
 
+            # to a log file (nohup, a batch job) too, at most twice a minute, so a long run shows its step
             bar = tqdm(total=self.total_steps, initial=self.state.step, desc=cfg.name, dynamic_ncols=True,
-                       disable=None)
+                       mininterval=0.1 if sys.stderr.isatty() else 30.0)
         stop = _StopOnSignal()
         start_step, t0 = self.state.step, time.perf_counter()
         window_sums: dict[str, float] = {}
