@@ -69,8 +69,17 @@ def evaluation_row(path: Path) -> dict:
     config = policy.parent / "config.yaml"
     train_seed = yaml.safe_load(config.read_text()).get("seed") if config.exists() else None
     return {"task": task, "memory_stride": int(info["memory_stride"]), "training_seed": train_seed,
-            "eval_seed": seeds[0], "role": ROLES.get(seeds[0], "other"), "checkpoint": str(policy),
-            "report": str(path), **{k: result.get(k) for k in KEPT}}
+            "eval_seed": seeds[0], "role": ROLES.get(seeds[0], "other"), "checkpoint": _shown(policy),
+            "report": _shown(path), **{k: result.get(k) for k in KEPT}}
+
+
+def _shown(path: Path) -> str:
+    """A path as the JSON keeps it: relative to where the script runs when it lies below, so the
+    summary reads the same on every machine."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
 
 
 def summarize(folders: list[Path]) -> dict:

@@ -143,6 +143,7 @@ def test_repo_configs_load_and_paper_recipe_matches_the_brief():
     ("lite", "quickstart", ["data.memory_stride=8", "data.text_encoder=minilm"]),
     ("lite_switches", "lite", ["model.prev_action_drop=1.0", "model.normalize_language=true"]),
     ("lite_baseline", "lite", ["model.normalize_language=true"]),
+    ("lite_switches_stride4", "lite_switches", ["data.memory_stride=4", "data.memory_steps=128"]),
 ])
 def test_lite_recipe_files_are_the_documented_overrides(recipe, base, overrides):
     """The README's grids ran as quickstart + overrides; the recipe files must train the same runs."""
