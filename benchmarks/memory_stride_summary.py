@@ -93,15 +93,9 @@ def summarize(folders: list[Path]) -> dict:
             raise ValueError(f"two {r['role']} evaluations of {r['checkpoint']}: {cell[r['role']]['report']} and "
                              f"{r['report']}; keep one")
         cell[r["role"]] = {k: r[k] for k in (*KEPT, "eval_seed", "report")}
-    seeds: dict[tuple, set] = {}
-    for task, stride, train_seed in cells:
-        seeds.setdefault((task, stride), set()).add(train_seed)
-    for (task, stride), found in seeds.items():
-        if len(found) > 1:  # the table pairs one policy per task and stride
-            raise ValueError(f"{task} at stride {stride} has training seeds {sorted(found, key=str)}; "
-                             "give the folders of one training seed")
     order = {s: i for i, s in enumerate(STRIDES)}
-    ordered = sorted(cells.values(), key=lambda c: (c["task"], order.get(c["memory_stride"], len(order))))
+    ordered = sorted(cells.values(), key=lambda c: (c["task"], c["training_seed"] or 0,
+                                                    order.get(c["memory_stride"], len(order))))
     choice = chosen_on_validation(ordered)
     return {"what": __doc__.split("\n\n")[0], "folders": [str(f) for f in folders], "cells": ordered,
             "paired_means": paired_means(ordered), "chosen_on_validation": choice,
@@ -109,8 +103,8 @@ def summarize(folders: list[Path]) -> dict:
 
 
 def chosen_on_validation(cells: list[dict]) -> dict:
-    """Per task, the stride with the higher validation success (a tie keeps stride 8, the recipe's and
-    the cheaper), reported on test; over the tasks with both strides measured on both seeds."""
+    """Per task (and training seed), the stride with the higher validation success (a tie keeps stride 8,
+    the recipe's and the cheaper), reported on test; over the rows with both strides on both seeds."""
     val, test = _pairs(cells, "validation"), _pairs(cells, "test")
     rows = []
     for task in sorted(set(val) & set(test)):
@@ -132,12 +126,18 @@ def choice_markdown(choice: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def row_label(cell: dict) -> str:
+    """A table row: the task, and the training seed where it is not 0 (strides pair within a seed)."""
+    seed = cell.get("training_seed")
+    return cell["task"] if seed in (0, None) else f"{cell['task']}, training seed {seed}"
+
+
 def _pairs(cells: list[dict], role: str) -> dict[str, dict[int, float]]:
-    """task -> stride -> success on ``role``, for tasks with that role measured at both strides."""
+    """row -> stride -> success on ``role``, for rows with that role measured at both strides."""
     by_task: dict[str, dict[int, float]] = {}
     for c in cells:
         if role in c and c["memory_stride"] in STRIDES:
-            by_task.setdefault(c["task"], {})[c["memory_stride"]] = c[role]["success"]
+            by_task.setdefault(row_label(c), {})[c["memory_stride"]] = c[role]["success"]
     return {t: s for t, s in by_task.items() if set(s) == set(STRIDES)}
 
 
@@ -162,18 +162,17 @@ def _fmt(cell: dict | None, role: str) -> str:
 def markdown(cells: list[dict]) -> str:
     lines = ["| task | stride 8, validation (seed 1) | stride 4, validation | stride 8, test (seed 0) | "
              "stride 4, test |", "|---|---|---|---|---|"]
-    tasks = list(dict.fromkeys(c["task"] for c in cells))
-    for task in tasks:
-        by_stride = {c["memory_stride"]: c for c in cells if c["task"] == task}
-        lines.append(f"| {task} | " + " | ".join(_fmt(by_stride.get(s), role) for role in ROLES.values()
+    for label in dict.fromkeys(row_label(c) for c in cells):
+        by_stride = {c["memory_stride"]: c for c in cells if row_label(c) == label}
+        lines.append(f"| {label} | " + " | ".join(_fmt(by_stride.get(s), role) for role in ROLES.values()
                                                  for s in STRIDES) + " |")
     means = paired_means(cells)
     row = []
     for role in ROLES.values():
         for s in STRIDES:
             m = means.get(role)
-            row.append(f"**{m[f'stride {s}']:.2f}** ({len(m['tasks'])} tasks)" if m else "")
-    lines.append("| **mean over the tasks run at both strides** | " + " | ".join(row) + " |")
+            row.append(f"**{m[f'stride {s}']:.2f}** ({len(m['tasks'])} rows)" if m else "")
+    lines.append("| **mean over the rows run at both strides** | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
 

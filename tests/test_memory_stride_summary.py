@@ -44,13 +44,18 @@ def test_pairs_strides_by_task_and_role_whichever_command_wrote_the_evaluation(t
     _report(tmp_path / "t4" / "RetrieveFruit.json", s4, "RetrieveFruit", 10, eval_seeds=(0,))
     _report(tmp_path / "t8" / "RetrieveFruit.json", s8, "RetrieveFruit", 6, eval_seeds=(0,))
     (tmp_path / "t8" / "notes.json").write_text(json.dumps({"anything": 1}))  # not an evaluation: ignored
+    # a second training seed at stride 4 only: its own row, outside the paired means
+    rf4_seed1 = _policy(tmp_path / "g4", "RetrieveFruit-lite-prism-seed1", "RetrieveFruit", 4, seed=1)
+    _report(rf4_seed1.parent / "eval" / "eval.json", rf4_seed1, "RetrieveFruit", 16)
     out = tmp_path / "summary.json"
     folders = [str(tmp_path / f) for f in ("g4", "g8", "t4", "t8")]
     assert _script().main([*folders, "--json", str(out), "--note", "machine=a test"]) == 0
     data = json.loads(out.read_text())
     assert data["machine"] == "a test"
     cells = {(c["task"], c["memory_stride"]): c for c in data["cells"]}
+    cells = {(c["task"], c["memory_stride"]): c for c in data["cells"] if c["training_seed"] == 0}
     assert set(cells) == {("RetrieveFruit", 4), ("RetrieveFruit", 8), ("MicrowaveBreadsticks", 4)}
+    assert "| RetrieveFruit, training seed 1 | not run | 0.80 (16/20) | not run | not run |" in data["markdown"]
     rf4 = cells["RetrieveFruit", 4]
     assert (rf4["validation"]["successes"], rf4["test"]["successes"], rf4["training_seed"]) == (12, 10, 0)
     assert "test" not in cells["MicrowaveBreadsticks", 4]
@@ -59,7 +64,7 @@ def test_pairs_strides_by_task_and_role_whichever_command_wrote_the_evaluation(t
     md = data["markdown"]
     assert "| RetrieveFruit | 0.40 (8/20) | 0.60 (12/20) | 0.30 (6/20) | 0.50 (10/20) |" in md
     assert "| MicrowaveBreadsticks | not run | 0.50 (10/20) | not run | not run |" in md
-    assert "| **mean over the tasks run at both strides** | **0.40** (1 tasks) | **0.60** (1 tasks) |" in md
+    assert "| **mean over the rows run at both strides** | **0.40** (1 rows) | **0.60** (1 rows) |" in md
     # the stride is chosen per task on validation and reported on test
     assert data["chosen_on_validation"]["tasks"] == [{"task": "RetrieveFruit", "stride": 4, "validation": 0.6,
                                                       "test": 0.5, "test_stride_8": 0.3}]
@@ -85,11 +90,6 @@ def test_pooled_seeds_duplicates_and_missing_runs_are_refused(tmp_path):
     _report(tmp_path / "lost" / "x.json", tmp_path / "elsewhere" / "policy", "RetrieveFruit", 1)
     with pytest.raises(FileNotFoundError, match="has no training_data.json"):
         _script().summarize([tmp_path / "lost"])
-    other = _policy(tmp_path / "g", "RetrieveFruit-lite-prism-seed1", "RetrieveFruit", 4, seed=1)
-    _report(tmp_path / "two" / "a.json", s4, "RetrieveFruit", 12)
-    _report(tmp_path / "two" / "b.json", other, "RetrieveFruit", 9)
-    with pytest.raises(ValueError, match="give the folders of one training seed"):
-        _script().summarize([tmp_path / "two"])
     with pytest.raises(FileNotFoundError, match="no such folder"):
         _script().summarize([tmp_path / "nowhere"])
     (tmp_path / "bad").mkdir()
