@@ -225,13 +225,14 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
     if ensemble:
         settings["ensemble_reduce"] = ensemble_reduce
     # the weights too: a policy retrained in place under the same path is another policy
-    prints = [folder_fingerprint(p) for p in (policy_dir if ensemble else [policy_dir])]
+    # (a missing folder: Checkpoint.load below says what is wrong)
+    prints = [folder_fingerprint(p) if Path(p).is_dir() else None for p in (policy_dir if ensemble else [policy_dir])]
     settings["weights_sha256"] = prints if ensemble else prints[0]
     t0 = time.perf_counter()
     if result_file.exists():
-        saved = json.loads(result_file.read_text()).get("settings")
-        if _same_evaluation(saved, settings):
-            return json.loads(result_file.read_text())["tasks"][task], 0.0
+        saved = json.loads(result_file.read_text())
+        if _same_evaluation(saved.get("settings"), settings):
+            return saved["tasks"][task], 0.0
     ckpts = [Checkpoint.load(p) for p in (policy_dir if ensemble else [policy_dir])]
     camera_size = camera_size_for(ckpts)  # the size the training demonstrations had
     for ckpt in ckpts:
