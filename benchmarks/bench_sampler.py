@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     result["machine"]["loadavg_after"] = os.getloadavg()
     print(json.dumps(result, indent=2))
     if args.out:
-        write_json(Path(args.out), result)
+        write_json(args.out, result)
     if tmp is not None:
         ds.close()
         tmp.cleanup()

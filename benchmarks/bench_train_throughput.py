@@ -147,7 +147,6 @@ def main(argv: list[str] | None = None) -> int:
               else platform.processor() or "cpu",
               "threads": torch.get_num_threads(), "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
               "results": results}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, report)
     print(f"wrote {args.out}")
     return 0

@@ -33,8 +33,8 @@ STRIDES = (8, 4)  # the baseline (lite_switches) first
 KEPT = ("success", "successes", "trials", "reached_decision", "milestones")
 
 
-def evaluation_files(folders: list[Path]) -> list[Path]:
-    """Every JSON file under the folders that is an evaluation report (a checkpoint and its tasks)."""
+def evaluation_files(folders: list[Path]) -> list[tuple[Path, dict]]:
+    """Every JSON file under the folders that is an evaluation report (a checkpoint and its tasks), read."""
     found = []
     for folder in folders:
         if not folder.is_dir():
@@ -47,13 +47,12 @@ def evaluation_files(folders: list[Path]) -> list[Path]:
             except ValueError as e:
                 raise ValueError(f"{f} is not valid JSON ({e}); rerun the evaluation that wrote it") from e
             if isinstance(data, dict) and {"checkpoint", "tasks"} <= data.keys() and isinstance(data["tasks"], dict):
-                found.append(f)
+                found.append((f, data))
     return found
 
 
-def evaluation_row(path: Path) -> dict:
+def evaluation_row(path: Path, data: dict) -> dict:
     """One evaluation: which policy (task, stride, training seed), on which evaluation seed, with what result."""
-    data = json.loads(path.read_text())
     policy = Path(data["checkpoint"])
     info_file = policy / "training_data.json"
     if not info_file.exists():
@@ -83,7 +82,7 @@ def _shown(path: Path) -> str:
 
 
 def summarize(folders: list[Path]) -> dict:
-    rows = [evaluation_row(f) for f in evaluation_files(folders)]
+    rows = [evaluation_row(f, data) for f, data in evaluation_files(folders)]
     cells: dict[tuple, dict] = {}
     for r in rows:
         key = (r["task"], r["memory_stride"], r["training_seed"])
@@ -142,7 +141,7 @@ def _pairs(cells: list[dict], role: str) -> dict[str, dict[int, float]]:
 
 
 def paired_means(cells: list[dict]) -> dict:
-    """Per role, the mean success of each stride over the tasks measured at both."""
+    """Per role, the mean success of each stride over the rows measured at both."""
     out = {}
     for role in ROLES.values():
         pairs = _pairs(cells, role)

@@ -203,7 +203,6 @@ def main() -> None:
                   f"{accs or 'no labelled steps'}  (chance {r['chance']:.2f})", flush=True)
         print(f"{r['task']:<28s} control steps from the cue's last sight to the first decision: "
               f"{r['cue_to_decision_steps']}", flush=True)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.json, {"encoder_id": args.encoder, "results": results})
     print(f"wrote {args.json}")
 

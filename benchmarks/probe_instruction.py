@@ -98,7 +98,6 @@ def main() -> None:
               f"wrong duration {r['l1_wrong_instruction']:.4f}, prediction shift {r['prediction_shift']:.4f} "
               f"(largest per step {r['max_step_shift']:.4f}) "
               f"({r['pairs']} pairs)")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.json, {"probe": "instruction_duration", "dataset": str(args.dataset), "results": results})
     print(f"wrote {args.json}")
 

@@ -118,7 +118,6 @@ def main() -> None:
         rows.append(r)
         print(f"{r['policy']:<12s} n={r['memory_steps']:<3d} own history -> true side {r['own_history_true_side']}/"
               f"{r['pairs']}; spliced opposite history -> follows it {r['spliced_history_follows_history']}/{r['pairs']}")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.json, {"probe": "memory_splice", "dataset": str(args.dataset), "first_demo": args.first_demo,
                            "results": rows})
     print(f"wrote {args.json}")

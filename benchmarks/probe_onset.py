@@ -155,7 +155,6 @@ def main() -> None:
                 mean = "n/a" if s["mean_error"] is None else f"{s['mean_error']:+.2f}"
                 print(f"  {cond:<23s} {g:<22s} n={s['n']:<3d} early {s['early']:<3d} on the step {s['on_the_step']:<3d} "
                       f"one late {s['one_late']:<3d} later {s['later']:<3d} never {s['never']:<3d} mean {mean}")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.json, {"probe": "action_onset", "dataset": str(args.dataset),
                            "thresholds": {"hold": args.hold, "move": args.move, "min_hold": args.min_hold,
                                           "dims": args.dims},

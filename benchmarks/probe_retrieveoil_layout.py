@@ -71,7 +71,6 @@ def main() -> None:
     r = layout_probe(args.dataset, args.encoder)
     for view, accs in r["accuracy"].items():
         print(f"{view:<48s} " + "  ".join(f"{b}: {a:.2f}" for b, a in accs.items()) + f"  (chance {r['chance']:.2f})")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.json, r)
     print(f"wrote {args.json}")
 

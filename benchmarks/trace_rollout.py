@@ -11,7 +11,6 @@ position, the gripper opening, whether the step is a decision step, and every fi
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -71,7 +70,7 @@ def main() -> None:
               f"{'decision ' if r['decision_step'] else ''}{fixtures}")
     print(f"success {out['success']} after {out['steps']} steps")
     if args.json:
-        write_json(Path(args.json), out)
+        write_json(args.json, out)
 
 
 if __name__ == "__main__":

@@ -207,7 +207,6 @@ def main(argv: list[str] | None = None) -> int:
            "date": time.strftime("%Y-%m-%d"), "machine": f"{platform.processor() or platform.machine()}, "
            f"{args.threads} torch thread(s)", "seconds": round(time.time() - start, 1), "runs": rows,
            "per_task": picks(rows), "notes": args.note}
-    args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.json, out)
     print(json.dumps(out["per_task"], indent=1))
     if args.plot is not None:

@@ -216,6 +216,7 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
     from .evaluation.runner import RolloutConfig
 
     ensemble = isinstance(policy_dir, (list, tuple))
+    policy_dirs = list(policy_dir) if ensemble else [policy_dir]
     eval_dir = Path(eval_dir)
     result_file = eval_dir / "eval.json"
     settings = {"checkpoint": [str(p) for p in policy_dir] if ensemble else str(policy_dir), "task": task,
@@ -226,14 +227,14 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
         settings["ensemble_reduce"] = ensemble_reduce
     # the weights too: a policy retrained in place under the same path is another policy
     # (a missing folder: Checkpoint.load below says what is wrong)
-    prints = [folder_fingerprint(p) if Path(p).is_dir() else None for p in (policy_dir if ensemble else [policy_dir])]
+    prints = [folder_fingerprint(p) if Path(p).is_dir() else None for p in policy_dirs]
     settings["weights_sha256"] = prints if ensemble else prints[0]
     t0 = time.perf_counter()
     if result_file.exists():
         saved = json.loads(result_file.read_text())
         if _same_evaluation(saved.get("settings"), settings):
             return saved["tasks"][task], 0.0
-    ckpts = [Checkpoint.load(p) for p in (policy_dir if ensemble else [policy_dir])]
+    ckpts = [Checkpoint.load(p) for p in policy_dirs]
     camera_size = camera_size_for(ckpts)  # the size the training demonstrations had
     for ckpt in ckpts:
         ckpt.check_task(task)
