@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
@@ -399,3 +400,15 @@ def test_a_trial_that_crashed_beyond_its_retries_runs_again_on_resume(tmp_path):
     agent = WaveCountingAgent()  # the marker is there: the env does not crash again
     again = run_rollouts(agent, c, progress=False, journal=_journal(tmp_path)).to_dict()
     assert agent.waves == [1] and again["failed_trials"] == 0 and again["trials"] == 2
+
+
+def test_write_json_replaces_the_file_whole_and_ends_with_a_newline(tmp_path):
+    from prism.evaluation.report import write_json
+
+    path = tmp_path / "deep" / "folder" / "result.json"
+    write_json(str(path), {"success": np.float32(0.5), "trials": 20})
+    write_json(path, {"success": 0.25, "trials": 20})
+    text = path.read_text()
+    assert text.endswith("}\n")
+    assert json.loads(text) == {"success": 0.25, "trials": 20}
+    assert [p.name for p in path.parent.iterdir()] == ["result.json"]
