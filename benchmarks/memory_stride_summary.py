@@ -141,14 +141,26 @@ def _pairs(cells: list[dict], role: str) -> dict[str, dict[int, float]]:
 
 
 def paired_means(cells: list[dict]) -> dict:
-    """Per role, the mean success of each stride over the rows measured at both."""
+    """Per role, the mean success of each stride over the rows measured at both; where such rows come from
+    more than one training seed, also per training seed (one row per task each, so no task counts twice)."""
     out = {}
+    seeds = sorted({c.get("training_seed") or 0 for c in cells})
     for role in ROLES.values():
         pairs = _pairs(cells, role)
         if pairs:
-            means = {f"stride {s}": round(sum(p[s] for p in pairs.values()) / len(pairs), 4) for s in STRIDES}
-            out[role] = {"tasks": sorted(pairs), **means}
+            out[role] = {"tasks": sorted(pairs), **_means(pairs)}
+            per_seed = {}
+            for seed in seeds:
+                seed_pairs = _pairs([c for c in cells if (c.get("training_seed") or 0) == seed], role)
+                if seed_pairs:
+                    per_seed[str(seed)] = {"tasks": sorted(seed_pairs), **_means(seed_pairs)}
+            if len(per_seed) > 1:
+                out[role]["by_training_seed"] = per_seed
     return out
+
+
+def _means(pairs: dict[str, dict[int, float]]) -> dict[str, float]:
+    return {f"stride {s}": round(sum(p[s] for p in pairs.values()) / len(pairs), 4) for s in STRIDES}
 
 
 def _fmt(cell: dict | None, role: str) -> str:
@@ -172,6 +184,13 @@ def markdown(cells: list[dict]) -> str:
             m = means.get(role)
             row.append(f"**{m[f'stride {s}']:.2f}** ({len(m['tasks'])} rows)" if m else "")
     lines.append("| **mean over the rows run at both strides** | " + " | ".join(row) + " |")
+    seeds = sorted({seed for m in means.values() for seed in m.get("by_training_seed", {})}, key=int)
+    for seed in seeds:
+        row = []
+        for role in ROLES.values():
+            m = means.get(role, {}).get("by_training_seed", {}).get(seed)
+            row += [f"{m[f'stride {s}']:.2f} ({len(m['tasks'])} rows)" if m else "" for s in STRIDES]
+        lines.append(f"| mean over training seed {seed}'s rows | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -96,3 +96,25 @@ def test_pooled_seeds_duplicates_and_missing_runs_are_refused(tmp_path):
     (tmp_path / "bad" / "cut.json").write_text('{"checkpoint": "a", "tas')
     with pytest.raises(ValueError, match="not valid JSON"):
         _script().summarize([tmp_path / "bad"])
+
+
+def test_rows_of_several_training_seeds_are_also_averaged_per_seed():
+    def cell(task, stride, seed, val, test):
+        return {"task": task, "memory_stride": stride, "training_seed": seed,
+                "validation": {"success": val, "successes": int(val * 20), "trials": 20},
+                "test": {"success": test, "successes": int(test * 20), "trials": 20}}
+
+    cells = [cell("RetrieveOil", 8, 0, 0.35, 0.25), cell("RetrieveOil", 4, 0, 0.10, 0.20),
+             cell("CookMeat", 8, 0, 0.25, 0.30), cell("CookMeat", 4, 0, 0.25, 0.55),
+             cell("RetrieveOil", 8, 1, 0.40, 0.30), cell("RetrieveOil", 4, 1, 0.20, 0.50)]
+    means = _script().paired_means(cells)
+    assert means["test"]["tasks"] == ["CookMeat", "RetrieveOil", "RetrieveOil, training seed 1"]
+    assert means["test"]["stride 4"] == pytest.approx((0.20 + 0.55 + 0.50) / 3, abs=1e-4)
+    by_seed = means["test"]["by_training_seed"]
+    assert by_seed["0"] == {"tasks": ["CookMeat", "RetrieveOil"], "stride 8": 0.275, "stride 4": 0.375}
+    assert by_seed["1"] == {"tasks": ["RetrieveOil, training seed 1"], "stride 8": 0.3, "stride 4": 0.5}
+    md = _script().markdown(cells)
+    assert "| mean over training seed 0's rows | 0.30 (2 rows) | 0.17 (2 rows) | 0.28 (2 rows) | 0.38 (2 rows) |" in md
+    assert "| mean over training seed 1's rows | 0.40 (1 rows) | 0.20 (1 rows) | 0.30 (1 rows) | 0.50 (1 rows) |" in md
+    # one training seed only: no per-seed breakdown
+    assert "by_training_seed" not in _script().paired_means(cells[:4])["test"]
