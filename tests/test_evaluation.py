@@ -412,3 +412,18 @@ def test_write_json_replaces_the_file_whole_and_ends_with_a_newline(tmp_path):
     assert text.endswith("}\n")
     assert json.loads(text) == {"success": 0.25, "trials": 20}
     assert [p.name for p in path.parent.iterdir()] == ["result.json"]
+
+
+def test_a_checkpoint_fingerprints_its_folder_once(tmp_path, monkeypatch):
+    from prism.evaluate import Checkpoint
+    from prism.evaluation import journal
+
+    (tmp_path / "model.safetensors").write_bytes(b"weights")
+    calls = []
+    real = journal.folder_fingerprint
+    monkeypatch.setattr(journal, "folder_fingerprint", lambda folder: calls.append(folder) or real(folder))
+    ckpt = Checkpoint(tmp_path, policy=None, adapter=None, memory_stride=8, tasks=[])
+    assert ckpt.fingerprint() == ckpt.fingerprint() == real(tmp_path)
+    assert calls == [tmp_path]
+    # one already known (the grid fingerprints the folder before it loads the checkpoint) is not read again
+    assert Checkpoint(tmp_path, None, None, 8, [], weights_sha256="ab").fingerprint() == "ab" and len(calls) == 1

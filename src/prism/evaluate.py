@@ -53,6 +53,16 @@ class Checkpoint:
     memory_stride: int
     tasks: list[str]
     camera_size: int | None = None  # the training demonstrations' camera image side, where recorded
+    weights_sha256: str | None = None  # folder_fingerprint(path), computed once on first use
+
+    def fingerprint(self) -> str:
+        """sha256 over the policy folder's files: which weights these are (a policy retrained in place is
+        another policy). Read once per checkpoint."""
+        from .evaluation.journal import folder_fingerprint
+
+        if self.weights_sha256 is None:
+            self.weights_sha256 = folder_fingerprint(self.path)
+        return self.weights_sha256
 
     @classmethod
     def load(cls, path: str | Path, memory_stride: int | None = None) -> "Checkpoint":
@@ -170,14 +180,14 @@ def evaluate_checkpoint(ckpt: Checkpoint | list[Checkpoint], cfg: RolloutConfig,
     checkpoint weights and settings) skips them (``prism.evaluation.journal``)."""
     import torch
 
-    from .evaluation.journal import TrialJournal, folder_fingerprint
+    from .evaluation.journal import TrialJournal
 
     torch.set_num_threads(threads)
     ckpts = ckpt if isinstance(ckpt, list) else [ckpt]
     cfg = dataclasses.replace(cfg, camera_size=camera_size_for(ckpts, cfg.camera_size),
                               env_kwargs={**ckpts[0].env_options(), **cfg.env_kwargs})
     if journal is not None:
-        identity = {"checkpoints": [{"path": str(c.path), "sha256": folder_fingerprint(c.path)} for c in ckpts],
+        identity = {"checkpoints": [{"path": str(c.path), "sha256": c.fingerprint()} for c in ckpts],
                     "memory_stride": ckpts[0].memory_stride, "temporal_ensemble": temporal_ensemble,
                     "ensemble_reduce": ensemble_reduce if len(ckpts) > 1 else None, "device": str(device),
                     "threads": threads, **{k: v for k, v in dataclasses.asdict(cfg).items()

@@ -235,6 +235,9 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
         if _same_evaluation(saved.get("settings"), settings):
             return saved["tasks"][task], 0.0
     ckpts = [Checkpoint.load(p) for p in policy_dirs]
+    for ckpt, p, fingerprint in zip(ckpts, policy_dirs, prints):
+        if ckpt.path == Path(p):  # the folder fingerprinted above: the trial journal need not read it again
+            ckpt.weights_sha256 = fingerprint
     camera_size = camera_size_for(ckpts)  # the size the training demonstrations had
     for ckpt in ckpts:
         ckpt.check_task(task)
