@@ -7,7 +7,9 @@ stride 4, the same with ``--data-from`` for stride 8; ``prism eval ... --seeds 0
 seed). This script reads every evaluation under the folders it is given, whichever command wrote it
 (a grid's ``runs/*/eval/eval.json`` or a ``prism eval --json`` file), and sorts each by what its
 checkpoint says about itself: the task, the memory stride (``policy/training_data.json``) and the
-training seed (the run's ``config.yaml``). Evaluation seed 1 is validation, 0 is test.
+training seed (the run's ``config.yaml``). Evaluation seed 1 is validation, 0 is test. An ensemble
+(``prism eval A B --ensemble mean``) is a row of its own, named by its members' training seeds ("0+1"),
+kept out of the single-policy means.
 
     python benchmarks/memory_stride_summary.py outputs/stride4 outputs/stride8 outputs/stride4_test \\
         outputs/stride8_test --json benchmarks/results/memory_stride4.json
@@ -52,24 +54,43 @@ def evaluation_files(folders: list[Path]) -> list[tuple[Path, dict]]:
 
 
 def evaluation_row(path: Path, data: dict) -> dict:
-    """One evaluation: which policy (task, stride, training seed), on which evaluation seed, with what result."""
-    policy = Path(data["checkpoint"])
-    info_file = policy / "training_data.json"
-    if not info_file.exists():
-        raise FileNotFoundError(f"{path} evaluated {policy}, which has no training_data.json: run this script "
-                                "where the runs are, or with the folders that hold them")
-    info = json.loads(info_file.read_text())
+    """One evaluation: which policy (task, stride, training seed; for an ensemble, its members' seeds joined
+    as "0+1"), on which evaluation seed, with what result."""
+    members = [Path(p) for p in data.get("ensemble") or [data["checkpoint"]]]
+    infos = [_policy_info(path, m) for m in members]
+    strides = sorted({stride for stride, _ in infos})
+    if len(strides) != 1:
+        raise ValueError(f"{path} is an ensemble of policies at memory strides {strides}; pair ensembles of one stride")
+    train_seed = infos[0][1] if len(members) == 1 else "+".join(str(seed) for _, seed in infos)
     if len(data["tasks"]) != 1:
         raise ValueError(f"{path} holds {len(data['tasks'])} tasks; evaluate one task per report")
     task, result = next(iter(data["tasks"].items()))
     seeds = sorted({eval_seed_of(s) for s in result["seeds"]})
     if len(seeds) != 1:
         raise ValueError(f"{path} pools evaluation seeds {seeds}; evaluate each seed on its own")
+    return {"task": task, "memory_stride": strides[0], "training_seed": train_seed,
+            "eval_seed": seeds[0], "role": ROLES.get(seeds[0], "other"),
+            "checkpoint": ", ".join(_shown(m) for m in members), "report": _shown(path),
+            **{k: result.get(k) for k in KEPT}}
+
+
+def _policy_info(report: Path, policy: Path) -> tuple[int, int | None]:
+    """(memory stride, training seed) of a policy folder, from its training_data.json and its run's config.yaml."""
+    info_file = policy / "training_data.json"
+    if not info_file.exists():
+        raise FileNotFoundError(f"{report} evaluated {policy}, which has no training_data.json: run this script "
+                                "where the runs are, or with the folders that hold them")
+    stride = int(json.loads(info_file.read_text())["memory_stride"])
     config = policy.parent / "config.yaml"
-    train_seed = yaml.safe_load(config.read_text()).get("seed") if config.exists() else None
-    return {"task": task, "memory_stride": int(info["memory_stride"]), "training_seed": train_seed,
-            "eval_seed": seeds[0], "role": ROLES.get(seeds[0], "other"), "checkpoint": _shown(policy),
-            "report": _shown(path), **{k: result.get(k) for k in KEPT}}
+    return stride, yaml.safe_load(config.read_text()).get("seed") if config.exists() else None
+
+
+def _is_ensemble(cell: dict) -> bool:
+    return isinstance(cell.get("training_seed"), str)
+
+
+def _seed_key(cell: dict) -> str:
+    return str(cell.get("training_seed") or 0)
 
 
 def _shown(path: Path) -> str:
@@ -93,7 +114,7 @@ def summarize(folders: list[Path]) -> dict:
                              f"{r['report']}; keep one")
         cell[r["role"]] = {k: r[k] for k in (*KEPT, "eval_seed", "report")}
     order = {s: i for i, s in enumerate(STRIDES)}
-    ordered = sorted(cells.values(), key=lambda c: (c["task"], c["training_seed"] or 0,
+    ordered = sorted(cells.values(), key=lambda c: (c["task"], _is_ensemble(c), _seed_key(c),
                                                     order.get(c["memory_stride"], len(order))))
     choice = chosen_on_validation(ordered)
     return {"what": __doc__.split("\n\n")[0], "folders": [str(f) for f in folders], "cells": ordered,
@@ -103,8 +124,9 @@ def summarize(folders: list[Path]) -> dict:
 
 def chosen_on_validation(cells: list[dict]) -> dict:
     """Per task (and training seed), the stride with the higher validation success (a tie keeps stride 8,
-    the recipe's and the cheaper), reported on test; over the rows with both strides on both seeds."""
-    val, test = _pairs(cells, "validation"), _pairs(cells, "test")
+    the recipe's and the cheaper), reported on test; over the single-policy rows with both strides on both seeds."""
+    single = [c for c in cells if not _is_ensemble(c)]
+    val, test = _pairs(single, "validation"), _pairs(single, "test")
     rows = []
     for task in sorted(set(val) & set(test)):
         stride = 4 if val[task][4] > val[task][8] else 8
@@ -128,7 +150,13 @@ def choice_markdown(choice: dict) -> str:
 def row_label(cell: dict) -> str:
     """A table row: the task, and the training seed where it is not 0 (strides pair within a seed)."""
     seed = cell.get("training_seed")
+    if _is_ensemble(cell):
+        return f"{cell['task']}, training seeds {seed} as one"
     return cell["task"] if seed in (0, None) else f"{cell['task']}, training seed {seed}"
+
+
+def group_label(seed: str) -> str:
+    return f"training seeds {seed} as one" if "+" in seed else f"training seed {seed}"
 
 
 def _pairs(cells: list[dict], role: str) -> dict[str, dict[int, float]]:
@@ -141,21 +169,23 @@ def _pairs(cells: list[dict], role: str) -> dict[str, dict[int, float]]:
 
 
 def paired_means(cells: list[dict]) -> dict:
-    """Per role, the mean success of each stride over the rows measured at both; where such rows come from
-    more than one training seed, also per training seed (one row per task each, so no task counts twice)."""
+    """Per role, the mean success of each stride over the single-policy rows measured at both; where paired
+    rows come from more than one training seed (or ensemble), also per seed (one row per task each, so no
+    task counts twice)."""
     out = {}
-    seeds = sorted({c.get("training_seed") or 0 for c in cells})
+    single = [c for c in cells if not _is_ensemble(c)]
+    groups = list(dict.fromkeys(_seed_key(c) for c in sorted(cells, key=lambda c: (_is_ensemble(c), _seed_key(c)))))
     for role in ROLES.values():
-        pairs = _pairs(cells, role)
+        pairs = _pairs(single, role)
+        per_seed = {}
+        for seed in groups:
+            seed_pairs = _pairs([c for c in cells if _seed_key(c) == seed], role)
+            if seed_pairs:
+                per_seed[seed] = {"tasks": sorted(seed_pairs), **_means(seed_pairs)}
         if pairs:
             out[role] = {"tasks": sorted(pairs), **_means(pairs)}
-            per_seed = {}
-            for seed in seeds:
-                seed_pairs = _pairs([c for c in cells if (c.get("training_seed") or 0) == seed], role)
-                if seed_pairs:
-                    per_seed[str(seed)] = {"tasks": sorted(seed_pairs), **_means(seed_pairs)}
-            if len(per_seed) > 1:
-                out[role]["by_training_seed"] = per_seed
+        if len(per_seed) > 1 or (per_seed and not pairs):
+            out.setdefault(role, {})["by_training_seed"] = per_seed
     return out
 
 
@@ -181,16 +211,16 @@ def markdown(cells: list[dict]) -> str:
     row = []
     for role in ROLES.values():
         for s in STRIDES:
-            m = means.get(role)
-            row.append(f"**{m[f'stride {s}']:.2f}** ({len(m['tasks'])} rows)" if m else "")
-    lines.append("| **mean over the rows run at both strides** | " + " | ".join(row) + " |")
-    seeds = sorted({seed for m in means.values() for seed in m.get("by_training_seed", {})}, key=int)
-    for seed in seeds:
+            m = means.get(role, {})
+            row.append(f"**{m[f'stride {s}']:.2f}** ({len(m['tasks'])} rows)" if "tasks" in m else "")
+    lines.append("| **mean over the single-policy rows run at both strides** | " + " | ".join(row) + " |")
+    groups = dict.fromkeys(seed for m in means.values() for seed in m.get("by_training_seed", {}))
+    for seed in groups:
         row = []
         for role in ROLES.values():
             m = means.get(role, {}).get("by_training_seed", {}).get(seed)
             row += [f"{m[f'stride {s}']:.2f} ({len(m['tasks'])} rows)" if m else "" for s in STRIDES]
-        lines.append(f"| mean over training seed {seed}'s rows | " + " | ".join(row) + " |")
+        lines.append(f"| mean over {group_label(seed)}'s rows | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -64,7 +64,7 @@ def test_pairs_strides_by_task_and_role_whichever_command_wrote_the_evaluation(t
     md = data["markdown"]
     assert "| RetrieveFruit | 0.40 (8/20) | 0.60 (12/20) | 0.30 (6/20) | 0.50 (10/20) |" in md
     assert "| MicrowaveBreadsticks | not run | 0.50 (10/20) | not run | not run |" in md
-    assert "| **mean over the rows run at both strides** | **0.40** (1 rows) | **0.60** (1 rows) |" in md
+    assert "| **mean over the single-policy rows run at both strides** | **0.40** (1 rows) | **0.60** (1 rows) |" in md
     # the stride is chosen per task on validation and reported on test
     assert data["chosen_on_validation"]["tasks"] == [{"task": "RetrieveFruit", "stride": 4, "validation": 0.6,
                                                       "test": 0.5, "test_stride_8": 0.3}]
@@ -118,3 +118,41 @@ def test_rows_of_several_training_seeds_are_also_averaged_per_seed():
     assert "| mean over training seed 1's rows | 0.40 (1 rows) | 0.20 (1 rows) | 0.30 (1 rows) | 0.50 (1 rows) |" in md
     # one training seed only: no per-seed breakdown
     assert "by_training_seed" not in _script().paired_means(cells[:4])["test"]
+
+
+def test_an_ensemble_evaluation_is_its_own_row_named_by_its_members_seeds(tmp_path):
+    def policies(stride):
+        return [_policy(tmp_path / f"g{stride}", f"RetrieveOil-lite-prism-seed{s}", "RetrieveOil", stride, seed=s)
+                for s in (0, 1)]
+
+    p4, p8 = policies(4), policies(8)
+    for stride, members, val, test in ((4, p4, 6, 9), (8, p8, 8, 7)):
+        for role_seed, k in ((1, val), (0, test)):
+            f = tmp_path / "ens" / f"RetrieveOil-stride{stride}-seed{role_seed}.json"
+            _report(f, members[0], "RetrieveOil", k, eval_seeds=(role_seed,))
+            data = json.loads(f.read_text())
+            data |= {"checkpoint": ", ".join(map(str, members)), "ensemble": [str(m) for m in members]}
+            f.write_text(json.dumps(data))
+        for member, k in zip(members, (5, 4)):
+            _report(member.parent / "eval" / "eval.json", member, "RetrieveOil", k)
+            _report(tmp_path / f"t{stride}" / f"{member.parent.name}.json", member, "RetrieveOil", k, eval_seeds=(0,))
+    data = _script().summarize([tmp_path / f for f in ("g4", "g8", "t4", "t8", "ens")])
+    ens = [c for c in data["cells"] if c["training_seed"] == "0+1"]
+    assert [(c["memory_stride"], c["validation"]["successes"], c["test"]["successes"]) for c in ens] == [(8, 8, 7),
+                                                                                                       (4, 6, 9)]
+    assert "| RetrieveOil, training seeds 0+1 as one | 0.40 (8/20) | 0.30 (6/20) | 0.35 (7/20) | 0.45 (9/20) |" \
+        in data["markdown"]
+    means = data["paired_means"]["test"]
+    # the single policies' mean leaves the ensemble out; the ensemble is its own group
+    assert means["tasks"] == ["RetrieveOil", "RetrieveOil, training seed 1"]
+    assert means["stride 4"] == pytest.approx(0.225) and set(means["by_training_seed"]) == {"0", "1", "0+1"}
+    assert means["by_training_seed"]["0+1"] == {"tasks": ["RetrieveOil, training seeds 0+1 as one"],
+                                                "stride 8": 0.35, "stride 4": 0.45}
+    assert "| mean over training seeds 0+1 as one's rows |" in data["markdown"]
+    assert [r["task"] for r in data["chosen_on_validation"]["tasks"]] == ["RetrieveOil", "RetrieveOil, training seed 1"]
+    # members at different strides cannot pair
+    bad = tmp_path / "bad" / "mixed.json"
+    _report(bad, p4[0], "RetrieveOil", 3)
+    bad.write_text(json.dumps(json.loads(bad.read_text()) | {"ensemble": [str(p4[0]), str(p8[1])]}))
+    with pytest.raises(ValueError, match=r"memory strides \[4, 8\]"):
+        _script().summarize([tmp_path / "bad"])
