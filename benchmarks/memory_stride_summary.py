@@ -148,14 +148,13 @@ def choice_markdown(choice: dict) -> str:
 
 
 def row_label(cell: dict) -> str:
-    """A table row: the task, and the training seed where it is not 0 (strides pair within a seed)."""
-    seed = cell.get("training_seed")
-    if _is_ensemble(cell):
-        return f"{cell['task']}, training seeds {seed} as one"
-    return cell["task"] if seed in (0, None) else f"{cell['task']}, training seed {seed}"
+    """A table row: the task, and the training seed(s) where not seed 0 alone (strides pair within a seed)."""
+    seed = _seed_key(cell)
+    return cell["task"] if seed == "0" else f"{cell['task']}, {group_label(seed)}"
 
 
 def group_label(seed: str) -> str:
+    """"training seed 1", or for an ensemble's joined seeds "training seeds 0+1 as one"."""
     return f"training seeds {seed} as one" if "+" in seed else f"training seed {seed}"
 
 

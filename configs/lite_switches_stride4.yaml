@@ -1,8 +1,8 @@
 # lite_switches replanning every 4 control steps (0.2 s) instead of 8, with twice the memory steps so
 # that it remembers the same 25.6 s (docs/results.md "Replanning every 0.2 s"). About twice the
-# training compute per step. It helped MicrowaveBreadsticks and WashAndReturnToOriginalSpot, tied
-# on four lite tasks and lost RetrieveOil (one training seed each): choose it per task on validation
-# seeds, not as the default. Identical to
+# training compute per step. On the eight lite tasks it helped MicrowaveBreadsticks and
+# WashAndReturnToOriginalSpot, and was no better on WashAndReturnToContainer and RetrieveOil over two
+# training seeds each: choose it per task on validation seeds, not as the default. Identical to
 #   --recipe lite_switches data.memory_stride=4 data.memory_steps=128
 base: lite_switches.yaml
 name: lite_switches_stride4
