@@ -1,0 +1,206 @@
+"""Put closed-loop evaluations side by side, with how sure each number is.
+
+    prism compare base=runs/a/eval/eval.json new=runs/b/eval/eval.json [--json PATH]
+
+Each EVAL is an evaluation's JSON (``prism eval --json``, or the eval.json that ``prism experiment``
+and ``prism quickstart`` write) or a folder holding its eval.json, optionally named ``LABEL=EVAL``.
+For every task the evaluations share the table gives each one's success with its trial count and
+a 95% Wilson interval, the trials that reached the memory-dependent decision, and where trials
+stopped (the task's progress milestones). Every later evaluation of a task is also compared with
+the first one: on the trial seeds both ran (``prism eval`` uses the same scenes for the same
+``--seeds``), pairs where only one of the two succeeded are counted and an exact two-sided
+McNemar test says how often chance alone would split them that unevenly. With 20 trials a
+Wilson interval is about +-0.2 wide; a difference the test puts at p > 0.05 is within noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from .report import write_json
+from .runner import eval_seed_of
+
+Z95 = 1.959964  # two-sided 95% normal quantile
+
+
+class CompareError(ValueError):
+    """An EVAL argument that cannot be read as an evaluation."""
+
+
+@dataclass
+class Evaluation:
+    label: str
+    path: Path
+    policy: str
+    checkpoint: str
+    tasks: dict[str, dict]  # task -> RolloutResult.to_dict()
+
+
+def load_evaluation(spec: str) -> Evaluation:
+    """``LABEL=PATH`` or ``PATH``: an evaluation JSON, or a folder with eval.json (the label defaults to PATH)."""
+    label, sep, given = spec.partition("=")
+    if not sep or not label or Path(spec).exists():  # a path may itself contain "="
+        label, given = spec, spec
+    path = Path(given)
+    if path.is_dir():
+        path = path / "eval.json"
+    if not path.is_file():
+        raise CompareError(f"{spec}: no evaluation at {path}; give the JSON that `prism eval --json` wrote, "
+                           "or the folder holding an eval.json (LABEL=PATH to name it)")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CompareError(f"{path} is not valid JSON ({e}): a truncated or overwritten file? rerun the "
+                           "evaluation that wrote it") from None
+    tasks = data.get("tasks") if isinstance(data, dict) else None
+    if not isinstance(tasks, dict) or not tasks:
+        raise CompareError(f"{path} is not an evaluation: it has no 'tasks' results (expected the JSON that "
+                           "`prism eval --json` writes)")
+    for task, r in tasks.items():
+        missing = [k for k in ("successes", "trials") if k not in r]
+        if missing:
+            raise CompareError(f"{path}: task {task!r} lacks {', '.join(missing)}; was it written by prism eval?")
+    return Evaluation(label, path, str(data.get("policy", "")), str(data.get("checkpoint", "")), tasks)
+
+
+def wilson_interval(successes: int, trials: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion; (nan, nan) without trials. Unlike
+    p +- z*sqrt(p(1-p)/n) it stays inside [0, 1] and is not empty at 0/20 or 20/20."""
+    if trials <= 0:
+        return float("nan"), float("nan")
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def mcnemar_exact_p(only_first: int, only_second: int) -> float:
+    """Two-sided exact McNemar test: the chance of a split of the discordant pairs at least this
+    uneven if either policy were equally likely to be the one that succeeds."""
+    n = only_first + only_second
+    if n == 0:
+        return 1.0
+    k = min(only_first, only_second)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
+def _trial_outcomes(result: dict) -> dict[int, bool]:
+    """Trial seed -> success, for the trials that completed (a crashed trial has no outcome)."""
+    return {int(t["seed"]): bool(t["success"]) for t in result.get("per_trial", []) if t.get("error") is None}
+
+
+def paired_difference(first: dict, second: dict) -> dict:
+    """``second`` against ``first`` on one task: the difference in success, and on their shared trial seeds
+    the pairs where only one succeeded with the exact McNemar p (None when they share no seed)."""
+    diff = {"difference": second["successes"] / second["trials"] - first["successes"] / first["trials"]
+            if first["trials"] and second["trials"] else float("nan")}
+    a, b = _trial_outcomes(first), _trial_outcomes(second)
+    shared = sorted(set(a) & set(b))
+    if not shared:
+        return {**diff, "paired_trials": 0, "only_first": None, "only_second": None, "p_value": None}
+    only_first = sum(a[s] and not b[s] for s in shared)
+    only_second = sum(b[s] and not a[s] for s in shared)
+    return {**diff, "paired_trials": len(shared), "only_first": only_first, "only_second": only_second,
+            "p_value": mcnemar_exact_p(only_first, only_second)}
+
+
+def _row(ev: Evaluation, task: str) -> dict:
+    r = ev.tasks[task]
+    k, n = int(r["successes"]), int(r["trials"])
+    lo, hi = wilson_interval(k, n)
+    seeds = sorted({eval_seed_of(int(s)) for s in r.get("seeds", [])})
+    return {"label": ev.label, "path": str(ev.path), "policy": ev.policy, "checkpoint": ev.checkpoint,
+            "success": k / n if n else float("nan"), "successes": k, "trials": n, "interval95": [lo, hi],
+            "reached_decision": r.get("reached_decision"), "eval_seeds": seeds,
+            "milestones": dict(r.get("milestones") or {})}
+
+
+def compare(evaluations: list[Evaluation]) -> dict:
+    """Per task (in the order first met): every evaluation's row, and each later one against the first."""
+    labels = [ev.label for ev in evaluations]
+    repeated = sorted({lab for lab in labels if labels.count(lab) > 1})
+    if repeated:
+        raise CompareError(f"the label(s) {', '.join(repeated)} name more than one evaluation: "
+                           "name each one, LABEL=PATH")
+    tasks: dict[str, dict] = {}
+    for ev in evaluations:
+        for task in ev.tasks:
+            tasks.setdefault(task, {"rows": [], "against_first": []})
+    for task, entry in tasks.items():
+        having = [ev for ev in evaluations if task in ev.tasks]
+        entry["rows"] = [_row(ev, task) for ev in having]
+        entry["against_first"] = [{"label": ev.label, "first": having[0].label,
+                                   **paired_difference(having[0].tasks[task], ev.tasks[task])}
+                                  for ev in having[1:]]
+    means = {}
+    for ev in evaluations:  # an evaluation of several tasks: its mean over them, each task weighted once
+        rates = [r["successes"] / r["trials"] for r in ev.tasks.values() if r["trials"]]
+        if len(ev.tasks) > 1 and rates:
+            means[ev.label] = {"mean_success": sum(rates) / len(rates), "tasks": len(rates)}
+    return {"tasks": tasks, "means": means}
+
+
+def _rate(k: int, n: int) -> str:
+    return f"{k / n:.2f} ({k}/{n})" if n else "n/a"
+
+
+def markdown(result: dict) -> str:
+    lines: list[str] = []
+    for task, entry in result["tasks"].items():
+        rows = entry["rows"]
+        lines += [f"### {task}", "", "| evaluation | success | 95% interval | reached decision | eval seeds |",
+                  "|---|---|---|---|---|"]
+        for r in rows:
+            lo, hi = r["interval95"]
+            interval = "n/a" if math.isnan(lo) else f"{lo:.2f}-{hi:.2f}"
+            reached = "n/a" if r["reached_decision"] is None else f"{r['reached_decision']}/{r['trials']}"
+            seeds = " ".join(map(str, r["eval_seeds"])) or "n/a"
+            lines.append(f"| {r['label']} | {_rate(r['successes'], r['trials'])} | {interval} | {reached} | {seeds} |")
+        names: list[str] = []
+        for r in rows:
+            names += [m for m in r["milestones"] if m not in names]
+        if names:
+            lines += ["", "| evaluation | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+            for r in rows:
+                cells = [f"{r['milestones'][m]}/{r['trials']}" if m in r["milestones"] else "n/a" for m in names]
+                lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
+        if entry["against_first"]:
+            lines += ["", "| against the first | difference | paired trials | only the first succeeded | "
+                          "only this one succeeded | exact McNemar p |", "|---|---|---|---|---|---|"]
+            for d in entry["against_first"]:
+                if d["paired_trials"]:
+                    paired = f"{d['paired_trials']} | {d['only_first']} | {d['only_second']} | {d['p_value']:.3f}"
+                else:
+                    paired = "0 (no shared trial seeds) | n/a | n/a | n/a"
+                lines.append(f"| {d['label']} vs {d['first']} | {d['difference']:+.2f} | {paired} |")
+        lines.append("")
+    if result["means"]:
+        lines += ["| evaluation | mean success over its tasks | tasks |", "|---|---|---|"]
+        lines += [f"| {label} | {m['mean_success']:.2f} | {m['tasks']} |" for label, m in result["means"].items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("evaluations", nargs="+", metavar="EVAL",
+                   help="an evaluation JSON or a folder with eval.json, optionally LABEL=EVAL; the first one of "
+                        "each task is the one the others are compared with")
+    p.add_argument("--json", type=Path, help="also write the comparison here")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        result = compare([load_evaluation(spec) for spec in args.evaluations])
+    except CompareError as e:
+        raise SystemExit(f"prism compare: {e}") from None
+    print(markdown(result))
+    if args.json:
+        write_json(args.json, {"evaluations": list(args.evaluations), **result})
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,110 @@
+"""`prism compare`: evaluations side by side, Wilson intervals and the paired McNemar test."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from prism.cli import main as prism_main
+from prism.evaluate import write_report
+from prism.evaluation.compare import (CompareError, compare, load_evaluation, markdown, mcnemar_exact_p,
+                                      paired_difference, wilson_interval)
+from prism.evaluation.runner import RolloutConfig, RolloutResult, TrialResult
+
+
+def _write_eval(folder, task, outcomes, seed=0, milestones=None, errors=(), tasks=None):
+    """An evaluation JSON through the evaluator's own writer: trial i of evaluation ``seed`` succeeds
+    where outcomes[i]; trials listed in ``errors`` crashed."""
+    results = []
+    for name, outs in (tasks or {task: outcomes}).items():
+        trials = [TrialResult(seed=s, success=bool(o) and i not in errors, steps=100,
+                              error="crashed" if i in errors else None, reached_decision=bool(o),
+                              milestones={"first": bool(o), "second": False, **(milestones or {})})
+                  for i, (s, o) in enumerate(zip(RolloutConfig(task=name, trials=len(outs), seeds=(seed,)).trial_seeds(), outs))]
+        results.append(RolloutResult(name, "lite", "policy", trials))
+    folder.mkdir(parents=True, exist_ok=True)
+    write_report(results, folder, folder / "eval.json", "prism", str(folder / "policy"), 8)
+    return folder / "eval.json"
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson_interval(0, 20)
+    assert lo == 0.0 and hi == pytest.approx(0.1611, abs=1e-4)
+    lo, hi = wilson_interval(10, 20)
+    assert (lo, hi) == pytest.approx((0.2993, 0.7007), abs=1e-4)
+    lo, hi = wilson_interval(20, 20)
+    assert lo == pytest.approx(0.8389, abs=1e-4) and hi == 1.0
+    assert all(math.isnan(x) for x in wilson_interval(0, 0))
+
+
+def test_mcnemar_exact_p():
+    assert mcnemar_exact_p(0, 0) == 1.0
+    assert mcnemar_exact_p(5, 0) == pytest.approx(2 / 32)
+    assert mcnemar_exact_p(0, 6) == pytest.approx(2 / 64)
+    assert mcnemar_exact_p(3, 3) == 1.0
+    assert mcnemar_exact_p(2, 7) == pytest.approx(mcnemar_exact_p(7, 2))
+    assert mcnemar_exact_p(2, 7) == pytest.approx(2 * (1 + 9 + 36) / 512)
+
+
+def test_paired_difference_counts_discordant_trials_and_skips_crashes(tmp_path):
+    a = load_evaluation(f"a={_write_eval(tmp_path / 'a', 'CookMeat', [1, 1, 0, 0, 1, 0])}")
+    b = load_evaluation(f"b={_write_eval(tmp_path / 'b', 'CookMeat', [0, 1, 1, 1, 1, 0], errors=(5,))}")
+    d = paired_difference(a.tasks["CookMeat"], b.tasks["CookMeat"])
+    assert d["paired_trials"] == 5  # trial 5 crashed in b: it has no outcome to pair
+    assert (d["only_first"], d["only_second"]) == (1, 2)
+    assert d["p_value"] == pytest.approx(mcnemar_exact_p(1, 2))
+    assert d["difference"] == pytest.approx(4 / 5 - 3 / 6)
+
+
+def test_compare_table_and_cli(tmp_path, capsys):
+    first = _write_eval(tmp_path / "base", "CookMeat", [1, 0, 0, 0], milestones={"late": True})
+    second = _write_eval(tmp_path / "new", "CookMeat", [1, 1, 1, 0])
+    other_seed = _write_eval(tmp_path / "val", "CookMeat", [1, 1, 0, 0], seed=1)
+    out = tmp_path / "cmp.json"
+    assert prism_main(["compare", f"base={first}", f"new={second.parent}", f"val={other_seed}",
+                       "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| base | 0.25 (1/4) |" in printed and "| new | 0.75 (3/4) |" in printed
+    assert "| new vs base | +0.50 | 4 | 0 | 2 | 0.500 |" in printed
+    assert "| val vs base | +0.25 | 0 (no shared trial seeds)" in printed
+    # milestones: the union in order, n/a where an evaluation lacks one
+    assert "| evaluation | first | second | late |" in printed and "| new | 3/4 | 0/4 | n/a |" in printed
+    saved = json.loads(out.read_text())
+    rows = saved["tasks"]["CookMeat"]["rows"]
+    assert [r["label"] for r in rows] == ["base", "new", "val"]
+    assert [r["eval_seeds"] for r in rows] == [[0], [0], [1]]
+    assert rows[0]["interval95"] == pytest.approx(list(wilson_interval(1, 4)))
+
+
+def test_compare_means_over_tasks_and_unshared_tasks(tmp_path):
+    both = load_evaluation(str(_write_eval(tmp_path / "two", None, None,
+                                           tasks={"CookMeat": [1, 1], "RetrieveOil": [0, 1]})))
+    one = load_evaluation(f"one={_write_eval(tmp_path / 'one', 'RetrieveOil', [1, 1])}")
+    result = compare([both, one])
+    assert list(result["tasks"]) == ["CookMeat", "RetrieveOil"]
+    assert [r["label"] for r in result["tasks"]["CookMeat"]["rows"]] == [both.label]
+    assert result["tasks"]["CookMeat"]["against_first"] == []
+    assert result["means"] == {both.label: {"mean_success": pytest.approx(0.75), "tasks": 2}}
+    assert "### RetrieveOil" in markdown(result)
+
+
+def test_bad_inputs_say_what_is_wrong(tmp_path):
+    with pytest.raises(CompareError, match="no evaluation at"):
+        load_evaluation(str(tmp_path / "missing.json"))
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"tasks": {"CookMeat": ')
+    with pytest.raises(CompareError, match="not valid JSON"):
+        load_evaluation(f"x={bad}")
+    bad.write_text(json.dumps({"loss": 0.1}))
+    with pytest.raises(CompareError, match="no 'tasks' results"):
+        load_evaluation(str(bad))
+    bad.write_text(json.dumps({"tasks": {"CookMeat": {"success": 0.5}}}))
+    with pytest.raises(CompareError, match="lacks successes, trials"):
+        load_evaluation(str(bad))
+    path = _write_eval(tmp_path / "e", "CookMeat", [1])
+    with pytest.raises(CompareError, match="name each one"):
+        compare([load_evaluation(f"same={path}"), load_evaluation(f"same={path}")])
+    with pytest.raises(SystemExit, match="prism compare: .*no evaluation"):
+        prism_main(["compare", str(tmp_path / "nowhere")])
