@@ -155,6 +155,30 @@ def test_bad_validation_settings_fail_before_training(tmp_path, demos):
     assert not (tmp_path / "runs").exists()
 
 
+def test_max_demos_trains_on_the_first_demos_and_holds_out_of_them(tmp_path, demos):
+    """data.max_demos: one big collection serves a demonstration-count study (the first N, in order)."""
+    trainer = Trainer(_with(_config(tmp_path, demos), data={"max_demos": 4, "val_demos": 1}))
+    assert trainer.val_demos == ["demo_2"]  # held out of the first four, not of all six
+    assert trainer.dataset.demo_keys == ["demo_0", "demo_1", "demo_3"]
+    assert len(trainer.dataset) == LENGTHS[0] + LENGTHS[1] + LENGTHS[3]
+    only = _with(_config(tmp_path, demos, name="first3"), data={"max_demos": 3, "val_demos": 0})
+    policy_dir = train(only)
+    assert json.loads((only.run_dir / "run_info.json").read_text())["dataset_windows"] == sum(LENGTHS[:3])
+    saved = json.loads((policy_dir / "training_data.json").read_text())
+    assert saved["demos"] == 3 and "validation_demos" not in saved
+    # normalisation comes from those three only (actions encode the demo index)
+    first3 = HistoryDataset(demos, **DATA, demos=["demo_0", "demo_1", "demo_2"])
+    assert torch.allclose(prism.load_policy(policy_dir).normalizer.action_mean,
+                          torch.tensor(first3.stats["action"]["mean"], dtype=torch.float32))
+    with pytest.raises(ConfigError, match=r"data.max_demos=7 but .* holds 6 demonstrations: collect more"):
+        Trainer(_with(_config(tmp_path, demos), data={"max_demos": 7}))
+    with pytest.raises(ConfigError, match=r"cannot hold out 2 of 2"):
+        Trainer(_with(_config(tmp_path, demos), data={"max_demos": 2, "val_demos": 2}))
+    tiny = Path(__file__).parents[1] / "configs" / "tiny_cpu.yaml"
+    with pytest.raises(ConfigError, match="data.max_demos must be a positive integer or null"):
+        RunConfig.load(tiny, ["data.max_demos=0"])
+
+
 def _ddp_validate(rank: int, world: int, port: int, cfg_dict: dict, out_dir: str) -> None:
     import os
 

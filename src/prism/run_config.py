@@ -116,7 +116,8 @@ class DataConfig:
     ``callable(path, encoder_id=..., memory_steps=..., ...)``; the default is prism's HDF5
     history sampler. ``memory_steps`` / ``chunk_size`` / ``text_dim`` None: follow the model.
     With ``val_demos`` > 0 it is called twice instead, with ``demos=[demo keys]`` (the training and
-    the held-out demos of the HDF5 file at ``path``)."""
+    the held-out demos of the HDF5 file at ``path``); with ``max_demos`` set, with the first
+    ``max_demos`` demo keys (less the held-out ones)."""
 
     path: str = ""
     dataset: str = DEFAULT_DATASET
@@ -141,6 +142,10 @@ class DataConfig:
     # demonstrations held out of training for a validation loss (evenly spaced through the file,
     # the same ones for every seed; see prism.training.validation). 0: train on every demo
     val_demos: int = 0
+    # train on the first max_demos demonstrations of the file only (collection order; None: all), so that
+    # one large collection serves a study of how success grows with the number of demonstrations.
+    # data.val_demos are held out of these
+    max_demos: int | None = None
 
     def __post_init__(self) -> None:
         _check(isinstance(self.path, str), f"data.path must be a string, got {self.path!r}")
@@ -150,6 +155,7 @@ class DataConfig:
             _positive_int("data", name, getattr(self, name), allow_none=True)
         for name in ("memory_stride", "window_stride"):
             _positive_int("data", name, getattr(self, name))
+        _positive_int("data", "max_demos", self.max_demos, allow_none=True)
         _check(self.windows in ("every-step", "cover"),
                f"data.windows must be 'every-step' or 'cover', got {self.windows!r}")
         if self.text_encoder is not None:

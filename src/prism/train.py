@@ -84,20 +84,29 @@ def build_dataset(cfg: RunConfig, memory_steps: int, chunk_size: int, text_dim: 
     except TypeError as e:
         if "demos" not in str(e):
             raise
-        raise ConfigError(f"data.val_demos needs a dataset that reads a subset of demonstrations: "
-                          f"{cfg.data.dataset} does not take demos=[...] ({e}); set data.val_demos=0") from e
+        raise ConfigError(f"data.val_demos and data.max_demos need a dataset that reads a subset of demonstrations: "
+                          f"{cfg.data.dataset} does not take demos=[...] ({e}); leave both unset") from e
 
 
-def validation_split(cfg: RunConfig) -> tuple[list[str], list[str]]:
-    """(training demo keys, held-out demo keys) of ``data.path`` for ``data.val_demos``."""
+def demo_selection(cfg: RunConfig) -> tuple[list[str], list[str]]:
+    """(training demo keys, held-out demo keys) of ``data.path``: its first ``data.max_demos``
+    demonstrations (all when None), ``data.val_demos`` of them held out."""
+    asked = [f"data.max_demos={cfg.data.max_demos}"] if cfg.data.max_demos else []
+    asked += [f"data.val_demos={cfg.data.val_demos}"] if cfg.data.val_demos else []
     try:
         with open_demo_file(cfg.data.path) as f:
             keys = list(f.demo_keys)
     except (OSError, ValueError, KeyError) as e:
-        raise ConfigError(f"data.val_demos={cfg.data.val_demos} holds demonstrations out of data.path, "
+        raise ConfigError(f"{' and '.join(asked)} choose demonstrations of data.path, "
                           f"but {cfg.data.path!r} cannot be read as a demonstration file ({e})") from e
+    if cfg.data.max_demos is not None:
+        if cfg.data.max_demos > len(keys):
+            raise ConfigError(f"data.max_demos={cfg.data.max_demos} but {cfg.data.path} holds {len(keys)} "
+                              "demonstrations: collect more (remembench collect --episodes N extends the file) "
+                              "or lower data.max_demos")
+        keys = keys[:cfg.data.max_demos]
     try:
-        held = held_out_demos(keys, cfg.data.val_demos)
+        held = held_out_demos(keys, cfg.data.val_demos) if cfg.data.val_demos else []
     except ValueError as e:
         raise ConfigError(f"{cfg.data.path}: {e}") from e
     chosen = set(held)
@@ -275,15 +284,18 @@ class Trainer:
         self.memory_steps, self.window, chunk, text_dim = resolve_window(cfg)
         self.val_demos: list[str] = []
         self.val_dataset = None
-        if cfg.data.val_demos and dataset is not None:
-            raise ConfigError("data.val_demos holds demonstrations out of data.path, but this run was given a "
-                              "built dataset; split it yourself or set data.val_demos=0")
-        if cfg.data.val_demos:
+        if (cfg.data.val_demos or cfg.data.max_demos) and dataset is not None:
+            raise ConfigError("data.val_demos and data.max_demos choose demonstrations of data.path, but this run "
+                              "was given a built dataset; choose them yourself or leave both unset")
+        train_demos = None
+        if cfg.data.val_demos or cfg.data.max_demos:
             if not Path(cfg.data.path).is_file():
                 raise FileNotFoundError(f"data.path {cfg.data.path!r} does not exist")
-            train_demos, self.val_demos = validation_split(cfg)
+            train_demos, self.val_demos = demo_selection(cfg)
+        if train_demos is not None:
             self.dataset = build_dataset(cfg, self.window, chunk, text_dim, demos=train_demos)
-            self.val_dataset = build_dataset(cfg, self.window, chunk, text_dim, demos=self.val_demos)
+            if self.val_demos:
+                self.val_dataset = build_dataset(cfg, self.window, chunk, text_dim, demos=self.val_demos)
         else:
             self.dataset = dataset if dataset is not None else build_dataset(cfg, self.window, chunk, text_dim)
         layout = data_layout(self.dataset, chunk, text_dim)
@@ -297,6 +309,8 @@ class Trainer:
         self.policy_kwargs = {**layout, "memory_steps": self.memory_steps, "chunk_size": chunk, "text_dim": text_dim}
         self.adapter = observation_adapter_settings(self.dataset)
         self.training_data = training_data_info(cfg)
+        if train_demos is not None and cfg.data.max_demos:
+            self.training_data["demos"] = len(train_demos) + len(self.val_demos)  # the first N of data.path
         if self.val_demos:
             self.training_data["validation_demos"] = list(self.val_demos)
             if len(self.val_dataset) < self.dist.world_size:
