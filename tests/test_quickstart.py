@@ -157,6 +157,28 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     assert grid["training"]["model.d_model"] == trained_on["model"]["d_model"]
     assert "data.path" not in grid["training"] and "seed" not in grid["training"]
     assert trained_on["data"]["path"] == str(demo_file)
+    # prism experiment demos: success against the number of demonstrations, each run on the first N of one file
+    demos = tmp_path / "demos"
+    with pytest.raises(ValueError, match="fewer than the largest --demos 2"):
+        main(["experiment", "demos", "--task", "CookMeat", "--demos", "1", "2", "--episodes", "1", "--perturb", "0.1",
+              "--data-from", str(out / "data"), "--out", str(demos), *toy])
+    with pytest.raises(ValueError, match="sets data.max_demos itself"):
+        main(["experiment", "demos", "--task", "CookMeat", "--demos", "1", "--perturb", "0.1",
+              "--data-from", str(out / "data"), "--out", str(demos), *toy, "data.max_demos=2"])
+    assert main(["experiment", "demos", "--task", "CookMeat", "--demos", "2", "1", "--trials", "1", "--perturb",
+                 "0.1", "--data-from", str(out / "data"), "--out", str(demos), *toy]) == 0
+    study = json.loads((demos / "results.json").read_text())
+    assert study["sweep"] == "demos" and study["demos"] == [2, 1] and study["episodes"] == 2
+    assert [c["demos"] for c in study["cells"]] == [2, 1] and demo_file.stat().st_mtime_ns == before
+    windows = {}
+    for n in (1, 2):
+        run = demos / "runs" / f"CookMeat-lite-prism-demos{n}-seed0"
+        assert json.loads((run / "policy" / "training_data.json").read_text())["demos"] == n
+        windows[n] = json.loads((run / "run_info.json").read_text())["dataset_windows"]
+    assert 0 < windows[1] < windows[2]  # the first demo's windows, then both demos'
+    table = study["markdown"].splitlines()
+    assert table[0].startswith("| demonstrations | success |") and table[2].startswith("| 1 | ")
+    assert (demos / "scaling.png").stat().st_size > 0
     # --checkpoint best-val evaluates each run's lowest-validation-loss policy; it needs held-out demos
     with pytest.raises(ValueError, match="add the override data.val_demos"):
         main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2",

@@ -1,14 +1,16 @@
-"""Experiments: a grid of tasks x policies x training seeds, and a memory-scaling study.
+"""Experiments: a grid of tasks x policies x training seeds, and scaling studies over memory n and
+over the number of demonstrations.
 
     prism experiment grid --tasks CookMeat WashAndReturnToContainer --policies prism prism-nomem lstm \\
         --seeds 0 1 --episodes 50 --trials 20 --out outputs/grid
     prism experiment scaling --task CookMeat --n 1 2 4 8 16 32 --out outputs/scaling
+    prism experiment demos --task CookMeat --demos 25 50 100 --out outputs/demos
     prism experiment merge outputs/grid_a/results.json outputs/grid_b/results.json --out outputs/grid
 
 Every cell goes through the same pipeline (collect -> feature cache -> train -> closed-loop
 eval; see prism.pipeline), so cells differ only in what the grid varies. Each cell resumes.
 Outputs: ``results.json`` (every cell with trial counts), ``table.md`` (policy x category, the
-paper's layout, pooled over tasks and seeds) and, for scaling, ``scaling.png``. ``merge`` joins
+paper's layout, pooled over tasks and seeds) and, for the scaling studies, ``scaling.png``. ``merge`` joins
 grids that split one study across machines or sessions into one table, refusing cells that
 were trained or executed differently.
 """
@@ -240,18 +242,18 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
 def evaluate_seed_ensembles(cells: list[dict], out: Path, reduce: str, *, variant: str, trials: int,
                             eval_seeds: tuple[int, ...], select_on: tuple[int, ...] = (), num_envs: int = 2,
                             temporal_ensemble: float | None = None, checkpoint: str = "final",
-                            per_memory: bool = False, videos: int = 1) -> list[dict]:
-    """Per task and policy (and memory budget n, ``per_memory``) with two or more training seeds: their
-    policies evaluated as one ensemble on the test seeds (and the validation seeds where given), each
-    evaluation resumable."""
+                            per: str | None = None, videos: int = 1) -> list[dict]:
+    """Per task and policy (and per value of a scaling study's cell field ``per``: "n" or "demos") with
+    two or more training seeds: their policies evaluated as one ensemble on the test seeds (and the
+    validation seeds where given), each evaluation resumable."""
     from .pipeline import evaluate_policy
     from .seed_ensembles import ensemble_folder, ensemble_groups, ensemble_row
 
     execution = _eval_folder(temporal_ensemble, checkpoint)[len("eval"):]  # e.g. "-bestval", as runs' folders
     rows = []
-    for key, mine in ensemble_groups(cells, ("task", "policy", "n") if per_memory else ("task", "policy")).items():
+    for key, mine in ensemble_groups(cells, ("task", "policy", per) if per else ("task", "policy")).items():
         task, policy = key[:2]
-        label = f"{policy}-n{key[2]}" if per_memory else policy  # the folder and file names
+        label = f"{policy}-{per}{key[2]}" if per else policy  # the folder and file names
         dirs, seeds = [Path(c["checkpoint"]) for c in mine], [c["seed"] for c in mine]
         name = f"{label}-ensemble{len(mine)}"
         kw = dict(trials=trials, num_envs=num_envs, temporal_ensemble=temporal_ensemble, ensemble_reduce=reduce)
@@ -264,82 +266,110 @@ def evaluate_seed_ensembles(cells: list[dict], out: Path, reduce: str, *, varian
                                             eval_seeds=tuple(select_on), videos=0, **kw)
             validation = {**validation, "seeds": list(select_on)}
         row = ensemble_row(task, policy, mine, reduce, result, validation)
-        rows.append({**row, "n": key[2]} if per_memory else row)
+        rows.append({**row, per: key[2]} if per else row)
         print(f"{task} {name} (seeds {seeds}): success {result['success']:.2f} ({result['successes']}/{result['trials']})")
     return rows
 
 
-def run_scaling(task: str, memory: list[int], out: Path, *, policy: str = "prism", seeds: list[int] = (0,),
-                episodes: int, trials: int, eval_seeds: tuple[int, ...], variant: str = "lite", workers: int = 2,
-                num_envs: int = 2, recipe: str = "quickstart.yaml", overrides: list[str] = (),
-                encoder_id: str | None = None, train_processes: int = 2, perturb: float = 0.0,
-                temporal_ensemble: float | None = None, data_from: Path | None = None,
-                checkpoint: str = "final", ensemble: str | None = None,
-                camera_size: int = DEFAULT_CAMERA_SIZE) -> dict:
+SWEEPS = {"n": "model.memory_steps", "demos": "data.max_demos"}  # a scaling study's cell field -> override
+
+
+def run_scaling(task: str, memory: list[int], out: Path, **kw) -> dict:
+    """Success against memory n: one run per budget n (``model.memory_steps=n``), on the same windows."""
+    return _run_sweep(task, "n", memory, out, **kw)
+
+
+def run_demo_scaling(task: str, demos: list[int], out: Path, *, episodes: int | None = None, **kw) -> dict:
+    """Success against the number of demonstrations: one collection of ``episodes`` (default: the
+    largest count), and one run per count N on its first N demonstrations (``data.max_demos=N``),
+    so every smaller training set is a subset of the larger ones."""
+    episodes = max(demos) if episodes is None else episodes
+    if episodes < max(demos):
+        raise ValueError(f"--episodes {episodes} is fewer than the largest --demos {max(demos)}: collect at least "
+                         f"{max(demos)} (leave --episodes out to collect exactly that many)")
+    return _run_sweep(task, "demos", demos, out, episodes=episodes, **kw)
+
+
+def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: str = "prism",
+               seeds: list[int] = (0,), episodes: int, trials: int, eval_seeds: tuple[int, ...],
+               variant: str = "lite", workers: int = 2, num_envs: int = 2, recipe: str = "quickstart.yaml",
+               overrides: list[str] = (), encoder_id: str | None = None, train_processes: int = 2,
+               perturb: float = 0.0, temporal_ensemble: float | None = None, data_from: Path | None = None,
+               checkpoint: str = "final", ensemble: str | None = None,
+               camera_size: int = DEFAULT_CAMERA_SIZE) -> dict:
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
     from .seed_ensembles import check_ensemble_choice
 
+    if not values or min(values) < 1:
+        raise ValueError(f"a scaling study needs positive values to sweep, got {values}")
+    field = SWEEPS[sweep]
+    swept = [o for o in overrides if o.split("=", 1)[0] == field]
+    if swept:
+        raise ValueError(f"{swept[0]}: the study sets {field} itself for each cell; drop the override")
     check_ensemble_choice(ensemble, seeds)
     checked = check_training([policy], recipe, overrides, encoder_id)[0]
     encoder_id = checked.data.encoder_id
     check_checkpoint_choice(checkpoint, checked)
     window = checked.data.memory_steps
-    if window is not None and max(memory) > window:
-        raise ValueError(f"memory n={max(memory)} exceeds the training windows (data.memory_steps={window}): "
+    if sweep == "n" and window is not None and max(values) > window:
+        raise ValueError(f"memory n={max(values)} exceeds the training windows (data.memory_steps={window}): "
                          f"such a budget would never see more than {window} steps; add the override "
-                         f"data.memory_steps={max(memory)} so every cell trains on the same, long enough windows")
+                         f"data.memory_steps={max(values)} so every cell trains on the same, long enough windows")
     coords = needs_object_coords([policy])
     data_dir = data_dir_for(out, data_from, [task], variant, object_coords=coords, perturb=perturb,
                             camera_size=camera_size)
     Path(out).mkdir(parents=True, exist_ok=True)  # only once the inputs are checked
     dataset = prepare_data(task, variant, episodes, data_dir, workers=workers, encoder_id=encoder_id,
                            object_coords=coords, perturb=perturb, camera_size=camera_size)
-    runs = [(n, seed, f"{task}-{variant}-{policy}-n{n}-seed{seed}") for n in memory for seed in seeds]
+    runs = [(v, seed, f"{task}-{variant}-{policy}-{sweep}{v}-seed{seed}") for v in values for seed in seeds]
     configs = [run_config_for(policy, dataset, out / "runs", name, recipe=recipe, seed=seed,
-                              overrides=[*overrides, f"model.memory_steps={n}"], encoder_id=encoder_id)
-               for n, seed, name in runs]
+                              overrides=[*overrides, f"{field}={v}"], encoder_id=encoder_id)
+               for v, seed, name in runs]
     trained = train_in_parallel(configs, processes=train_processes)
     cells = []
-    for (n, seed, name), (final_dir, seconds_train) in zip(runs, trained):
+    for (v, seed, name), (final_dir, seconds_train) in zip(runs, trained):
         policy_dir, extra = _selected_policy(final_dir, checkpoint)
         result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
                                                out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint),
                                                trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=0,
                                                temporal_ensemble=temporal_ensemble)
         cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval,
-                               {"n": n, **extra}))
-        print(f"n={n} seed={seed}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
+                               {sweep: v, **extra}))
+        print(f"{sweep}={v} seed={seed}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
         write_json(out / "results.json", {"cells": cells})
     ensembles = evaluate_seed_ensembles(cells, out, ensemble, variant=variant, trials=trials, eval_seeds=eval_seeds,
                                         num_envs=num_envs, temporal_ensemble=temporal_ensemble,
-                                        checkpoint=checkpoint, per_memory=True, videos=0) if ensemble else []
-    data = {"task": task, "variant": variant, "policy": policy, "cells": cells, "memory_steps": memory,
+                                        checkpoint=checkpoint, per=sweep, videos=0) if ensemble else []
+    data = {"task": task, "variant": variant, "policy": policy, "sweep": sweep, "cells": cells,
+            ("memory_steps" if sweep == "n" else "demos"): list(values),
             "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "collect_perturb": perturb, "encoder_id": encoder_id, "camera_size": camera_size,
             "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint, "ensemble": ensemble,
             "ensembles": ensembles, "data_dir": str(data_dir)}
-    md = scaling_markdown(cells, checked.data.memory_stride)
+    md = scaling_markdown(cells, checked.data.memory_stride, sweep)
     if ensembles:
         md += f"\nThe training seeds' policies acting as one ({ensemble} of their chunks):\n\n" + \
-              scaling_ensemble_markdown(ensembles)
+              scaling_ensemble_markdown(ensembles, sweep)
     data["markdown"] = md
     (out / "table.md").write_text(md)
     print(md)
     write_json(out / "results.json", data)
-    plot_scaling(cells, out / "scaling.png", f"{policy} on {task}-{variant}", ensembles)
+    plot_scaling(cells, out / "scaling.png", f"{policy} on {task}-{variant}", ensembles, sweep)
     return data
 
 
-def scaling_markdown(cells: list[dict], memory_stride: int) -> str:
-    """Success per memory budget n, pooled over training seeds (each seed's too where several), with
-    the history n spans, how many trials reached the decision, and where they stopped."""
+def scaling_markdown(cells: list[dict], memory_stride: int, sweep: str = "n") -> str:
+    """Success per memory budget n (or per number of demonstrations, ``sweep="demos"``), pooled over
+    training seeds (each seed's too where several), with the history n spans, how many trials reached
+    the decision, and where they stopped."""
     from remembench.tasks.base import CONTROL_FREQ
 
-    lines = ["| memory n | history | success | reached the decision | trials reaching each milestone |",
-             "|---|---|---|---|---|"]
-    for n in sorted({c["n"] for c in cells}):
-        mine = [c for c in cells if c["n"] == n]
+    first = "| memory n | history |" if sweep == "n" else "| demonstrations |"
+    lines = [first + " success | reached the decision | trials reaching each milestone |",
+             "|---|" + ("---|" if sweep == "n" else "") + "---|---|---|"]
+    for v in sorted({c[sweep] for c in cells}):
+        mine = [c for c in cells if c[sweep] == v]
         trials, successes = sum(c["trials"] for c in mine), sum(c["successes"] for c in mine)
         success = f"{successes / max(trials, 1):.2f} ({successes}/{trials})"
         if len(mine) > 1:
@@ -347,45 +377,50 @@ def scaling_markdown(cells: list[dict], memory_stride: int) -> str:
         reached = [c.get("reached_decision") for c in mine]
         reached = f"{sum(reached)}/{trials}" if None not in reached else "–"
         milestones = pooled_milestones(mine)[0]["milestones"]  # one policy and task in a scaling study
-        steps = n * memory_stride
-        lines.append(f"| {n} | {steps} control steps ({steps / CONTROL_FREQ:.1f} s) | {success} | {reached} | "
+        steps = v * memory_stride
+        head = f"| {v} | {steps} control steps ({steps / CONTROL_FREQ:.1f} s) |" if sweep == "n" else f"| {v} |"
+        lines.append(f"{head} {success} | {reached} | "
                      + (", ".join(f"{name} {k}" for name, k in milestones.items()) or "–") + " |")
     return "\n".join(lines) + "\n"
 
 
-def scaling_ensemble_markdown(rows: list[dict]) -> str:
-    lines = ["| memory n | ensemble of the seeds | mean seed | best seed (picked on test) |", "|---|---|---|---|"]
-    for r in sorted(rows, key=lambda r: r["n"]):
-        lines.append(f"| {r['n']} | {r['success']:.2f} ({r['successes']}/{r['trials']}) | "
+def scaling_ensemble_markdown(rows: list[dict], sweep: str = "n") -> str:
+    first = "memory n" if sweep == "n" else "demonstrations"
+    lines = [f"| {first} | ensemble of the seeds | mean seed | best seed (picked on test) |", "|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: r[sweep]):
+        lines.append(f"| {r[sweep]} | {r['success']:.2f} ({r['successes']}/{r['trials']}) | "
                      f"{r['mean_member_success']:.2f} | {r['best_member_success']:.2f} |")
     return "\n".join(lines) + "\n"
 
 
-def plot_scaling(cells: list[dict], path: Path, title: str, ensembles: list[dict] = ()) -> None:
-    """Mean success over training seeds per n (bars: their spread), and the seeds' ensemble where run."""
+def plot_scaling(cells: list[dict], path: Path, title: str, ensembles: list[dict] = (), sweep: str = "n") -> None:
+    """Mean success over training seeds per n (or number of demonstrations; bars: their spread), and
+    the seeds' ensemble where run."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ns = sorted({c["n"] for c in cells})
+    xs = sorted({c[sweep] for c in cells})
     means, errs = [], []
-    for n in ns:
-        s = [c["success"] for c in cells if c["n"] == n]
+    for x in xs:
+        s = [c["success"] for c in cells if c[sweep] == x]
         m = sum(s) / len(s)
         means.append(m)
-        errs.append(math.sqrt(sum((x - m) ** 2 for x in s) / len(s)) if len(s) > 1 else 0.0)
+        errs.append(math.sqrt(sum((y - m) ** 2 for y in s) / len(s)) if len(s) > 1 else 0.0)
     fig, ax = plt.subplots(figsize=(5, 3.2))
-    ax.errorbar(ns, means, yerr=errs, marker="o", capsize=3,
-                label=f"one seed (mean of {len(cells) // len(ns)})" if ensembles else None)
+    ax.errorbar(xs, means, yerr=errs, marker="o", capsize=3,
+                label=f"one seed (mean of {len(cells) // len(xs)})" if ensembles else None)
     if ensembles:
-        rows = sorted(ensembles, key=lambda r: r["n"])
-        ax.plot([r["n"] for r in rows], [r["success"] for r in rows], marker="s", linestyle="--",
+        rows = sorted(ensembles, key=lambda r: r[sweep])
+        ax.plot([r[sweep] for r in rows], [r["success"] for r in rows], marker="s", linestyle="--",
                 label=f"the seeds as one ({rows[0]['reduce']})")
         ax.legend(fontsize=8)
     ax.set_xscale("log", base=2)
+    if sweep == "demos":  # counts like 25, 50, 150 read better as themselves than as powers of two
+        ax.set_xticks(xs, [str(x) for x in xs])
     ax.set_ylim(-0.05, 1.05)
-    ax.set_xlabel("memory n (memory steps)")
+    ax.set_xlabel("memory n (memory steps)" if sweep == "n" else "demonstrations trained on")
     ax.set_ylabel("closed-loop success")
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
@@ -458,6 +493,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also evaluate, per memory n, the policies of all training seeds acting as one "
                         "(prism eval A B C --ensemble) on --eval-seeds; a second curve in the plot (needs two or "
                         "more --seeds)")
+    d = sub.add_parser("demos", parents=[common], help="success vs the number of demonstrations for one task")
+    d.add_argument("--task", required=True)
+    d.add_argument("--policy", default="prism")
+    d.add_argument("--demos", type=int, nargs="+", required=True, metavar="N",
+                   help="demonstration counts; each run trains on the first N of one collection (data.max_demos=N)")
+    d.add_argument("--ensemble", choices=["mean", "median"],
+                   help="also evaluate, per count, the policies of all training seeds acting as one")
+    d.set_defaults(episodes=None)  # collect the largest --demos unless told more (a --data-from file may hold more)
     m = sub.add_parser("merge", help="one table from several grids' results.json (a study split across machines)")
     m.add_argument("results", nargs="+", type=Path, help="results.json files written by prism experiment grid")
     m.add_argument("--out", type=Path, required=True, help="folder for the merged results.json and table.md")
@@ -482,6 +525,9 @@ def run(args: argparse.Namespace) -> int:
     if args.experiment == "grid":
         run_grid(args.tasks, args.policies, args.seeds, args.out, parallel_tasks=args.parallel_tasks,
                  select_on=tuple(args.select_on), ensemble=args.ensemble, **common)
+    elif args.experiment == "demos":
+        run_demo_scaling(args.task, args.demos, args.out, policy=args.policy, seeds=args.seeds,
+                         ensemble=args.ensemble, **common)
     else:
         run_scaling(args.task, args.n, args.out, policy=args.policy, seeds=args.seeds, ensemble=args.ensemble,
                     **common)
