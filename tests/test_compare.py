@@ -56,25 +56,32 @@ def test_paired_difference_counts_discordant_trials_and_skips_crashes(tmp_path):
     assert (d["only_first"], d["only_second"]) == (1, 2)
     assert d["p_value"] == pytest.approx(mcnemar_exact_p(1, 2))
     assert d["difference"] == pytest.approx(4 / 5 - 3 / 6)
+    other = load_evaluation(str(_write_eval(tmp_path / "c", "CookMeat", [1, 1], seed=1)))
+    assert paired_difference(a.tasks["CookMeat"], other.tasks["CookMeat"])["paired_trials"] == 0
 
 
 def test_compare_table_and_cli(tmp_path, capsys):
     first = _write_eval(tmp_path / "base", "CookMeat", [1, 0, 0, 0], milestones={"late": True})
     second = _write_eval(tmp_path / "new", "CookMeat", [1, 1, 1, 0])
     other_seed = _write_eval(tmp_path / "val", "CookMeat", [1, 1, 0, 0], seed=1)
+    other_seed_new = _write_eval(tmp_path / "val_new", "CookMeat", [0, 1, 0, 0], seed=1)
     out = tmp_path / "cmp.json"
-    assert prism_main(["compare", f"base={first}", f"new={second.parent}", f"val={other_seed}",
-                       "--json", str(out)]) == 0
+    assert prism_main(["compare", f"base={first}", f"val={other_seed}", f"new={second.parent}",
+                       f"val_new={other_seed_new}", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "| base | 0.25 (1/4) |" in printed and "| new | 0.75 (3/4) |" in printed
+    # each against the first on its own evaluation seeds: test with test, validation with validation
     assert "| new vs base | +0.50 | 4 | 0 | 2 | 0.500 |" in printed
-    assert "| val vs base | +0.25 | 0 (no shared trial seeds)" in printed
+    assert "| val_new vs val | -0.25 | 4 | 1 | 0 | 1.000 |" in printed
+    assert "val vs base" not in printed
     # milestones: the union in order, n/a where an evaluation lacks one
     assert "| evaluation | first | second | late |" in printed and "| new | 3/4 | 0/4 | n/a |" in printed
     saved = json.loads(out.read_text())
     rows = saved["tasks"]["CookMeat"]["rows"]
-    assert [r["label"] for r in rows] == ["base", "new", "val"]
-    assert [r["eval_seeds"] for r in rows] == [[0], [0], [1]]
+    assert [r["label"] for r in rows] == ["base", "val", "new", "val_new"]
+    assert [r["eval_seeds"] for r in rows] == [[0], [1], [0], [1]]
+    assert [(d["label"], d["first"]) for d in saved["tasks"]["CookMeat"]["against_first"]] == \
+        [("new", "base"), ("val_new", "val")]
     assert rows[0]["interval95"] == pytest.approx(list(wilson_interval(1, 4)))
 
 

@@ -7,8 +7,9 @@ and ``prism quickstart`` write) or a folder holding its eval.json, optionally na
 For every task the evaluations share the table gives each one's success with its trial count and
 a 95% Wilson interval, the trials that reached the memory-dependent decision, and where trials
 stopped (the task's progress milestones). Every later evaluation of a task is also compared with
-the first one: on the trial seeds both ran (``prism eval`` uses the same scenes for the same
-``--seeds``), pairs where only one of the two succeeded are counted and an exact two-sided
+the first one on the same evaluation seeds (``prism eval`` runs the same scenes for the same
+``--seeds``, so validation and test evaluations are each compared among themselves): on the trial
+seeds both ran, pairs where only one of the two succeeded are counted and an exact two-sided
 McNemar test says how often chance alone would split them that unevenly. With 20 trials a
 Wilson interval is about +-0.2 wide; a difference the test puts at p > 0.05 is within noise.
 """
@@ -122,7 +123,8 @@ def _row(ev: Evaluation, task: str) -> dict:
 
 
 def compare(evaluations: list[Evaluation]) -> dict:
-    """Per task (in the order first met): every evaluation's row, and each later one against the first."""
+    """Per task (in the order first met): every evaluation's row, and each later one against the first
+    evaluation of that task on the same evaluation seeds."""
     labels = [ev.label for ev in evaluations]
     repeated = sorted({lab for lab in labels if labels.count(lab) > 1})
     if repeated:
@@ -135,9 +137,12 @@ def compare(evaluations: list[Evaluation]) -> dict:
     for task, entry in tasks.items():
         having = [ev for ev in evaluations if task in ev.tasks]
         entry["rows"] = [_row(ev, task) for ev in having]
-        entry["against_first"] = [{"label": ev.label, "first": having[0].label,
-                                   **paired_difference(having[0].tasks[task], ev.tasks[task])}
-                                  for ev in having[1:]]
+        first_on: dict[tuple, Evaluation] = {}  # evaluation seeds -> the first evaluation run on them
+        for ev, row in zip(having, entry["rows"]):
+            first = first_on.setdefault(tuple(row["eval_seeds"]), ev)
+            if first is not ev:
+                entry["against_first"].append({"label": ev.label, "first": first.label, "eval_seeds": row["eval_seeds"],
+                                               **paired_difference(first.tasks[task], ev.tasks[task])})
     means = {}
     for ev in evaluations:  # an evaluation of several tasks: its mean over them, each task weighted once
         rates = [r["successes"] / r["trials"] for r in ev.tasks.values() if r["trials"]]
@@ -171,8 +176,9 @@ def markdown(result: dict) -> str:
                 cells = [f"{r['milestones'][m]}/{r['trials']}" if m in r["milestones"] else "n/a" for m in names]
                 lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
         if entry["against_first"]:
-            lines += ["", "| against the first | difference | paired trials | only the first succeeded | "
-                          "only this one succeeded | exact McNemar p |", "|---|---|---|---|---|---|"]
+            lines += ["", "| against the first on the same eval seeds | difference | paired trials | "
+                          "only the first succeeded | only this one succeeded | exact McNemar p |",
+                      "|---|---|---|---|---|---|"]
             for d in entry["against_first"]:
                 if d["paired_trials"]:
                     paired = f"{d['paired_trials']} | {d['only_first']} | {d['only_second']} | {d['p_value']:.3f}"
@@ -189,8 +195,9 @@ def markdown(result: dict) -> str:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("evaluations", nargs="+", metavar="EVAL",
-                   help="an evaluation JSON or a folder with eval.json, optionally LABEL=EVAL; the first one of "
-                        "each task is the one the others are compared with")
+                   help="an evaluation JSON or a folder with eval.json, optionally LABEL=EVAL; per task, the "
+                        "first one on each set of evaluation seeds is the one the others on those seeds are "
+                        "compared with")
     p.add_argument("--json", type=Path, help="also write the comparison here")
 
 
