@@ -7,7 +7,7 @@ and ``prism quickstart`` write) or a folder holding its eval.json, optionally na
 For every task the evaluations share the table gives each one's success with its trial count and
 a 95% Wilson interval, the trials that reached the memory-dependent decision, and where trials
 stopped (the task's progress milestones). Every later evaluation of a task is also compared with
-the first one on the same evaluation seeds (``prism eval`` runs the same scenes for the same
+the first one on the same evaluation seeds and variant (``prism eval`` runs the same scenes for the same
 ``--seeds``, so validation and test evaluations are each compared among themselves): on the trial
 seeds both ran, pairs where only one of the two succeeded are counted and an exact two-sided
 McNemar test says how often chance alone would split them that unevenly. With 20 trials a
@@ -137,9 +137,9 @@ def compare(evaluations: list[Evaluation]) -> dict:
     for task, entry in tasks.items():
         having = [ev for ev in evaluations if task in ev.tasks]
         entry["rows"] = [_row(ev, task) for ev in having]
-        first_on: dict[tuple, Evaluation] = {}  # evaluation seeds -> the first evaluation run on them
+        first_on: dict[tuple, Evaluation] = {}  # (variant, evaluation seeds) -> the first evaluation run on them
         for ev, row in zip(having, entry["rows"]):
-            first = first_on.setdefault(tuple(row["eval_seeds"]), ev)
+            first = first_on.setdefault((ev.tasks[task].get("variant"), *row["eval_seeds"]), ev)
             if first is not ev:
                 entry["against_first"].append({"label": ev.label, "first": first.label, "eval_seeds": row["eval_seeds"],
                                                **paired_difference(first.tasks[task], ev.tasks[task])})
