@@ -11,7 +11,7 @@ the first one on the same evaluation seeds and variant (``prism eval`` runs the 
 ``--seeds``, so validation and test evaluations are each compared among themselves): on the trial
 seeds both ran, pairs where only one of the two succeeded are counted and an exact two-sided
 McNemar test says how often chance alone would split them that unevenly. With 20 trials a
-Wilson interval is about +-0.2 wide; a difference the test puts at p > 0.05 is within noise.
+Wilson interval reaches up to +-0.2; a difference the test puts at p > 0.05 is not told apart from noise.
 """
 
 from __future__ import annotations
