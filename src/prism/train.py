@@ -287,12 +287,10 @@ class Trainer:
         if (cfg.data.val_demos or cfg.data.max_demos) and dataset is not None:
             raise ConfigError("data.val_demos and data.max_demos choose demonstrations of data.path, but this run "
                               "was given a built dataset; choose them yourself or leave both unset")
-        train_demos = None
         if cfg.data.val_demos or cfg.data.max_demos:
             if not Path(cfg.data.path).is_file():
                 raise FileNotFoundError(f"data.path {cfg.data.path!r} does not exist")
             train_demos, self.val_demos = demo_selection(cfg)
-        if train_demos is not None:
             self.dataset = build_dataset(cfg, self.window, chunk, text_dim, demos=train_demos)
             if self.val_demos:
                 self.val_dataset = build_dataset(cfg, self.window, chunk, text_dim, demos=self.val_demos)
@@ -309,8 +307,8 @@ class Trainer:
         self.policy_kwargs = {**layout, "memory_steps": self.memory_steps, "chunk_size": chunk, "text_dim": text_dim}
         self.adapter = observation_adapter_settings(self.dataset)
         self.training_data = training_data_info(cfg)
-        if train_demos is not None and cfg.data.max_demos:
-            self.training_data["demos"] = len(train_demos) + len(self.val_demos)  # the first N of data.path
+        if cfg.data.max_demos:
+            self.training_data["demos"] = cfg.data.max_demos  # the first N of data.path (demo_selection checked)
         if self.val_demos:
             self.training_data["validation_demos"] = list(self.val_demos)
             if len(self.val_dataset) < self.dist.world_size:
