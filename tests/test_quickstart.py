@@ -165,19 +165,31 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     with pytest.raises(ValueError, match="sets data.max_demos itself"):
         main(["experiment", "demos", "--task", "CookMeat", "--demos", "1", "--perturb", "0.1",
               "--data-from", str(out / "data"), "--out", str(demos), *toy, "data.max_demos=2"])
+    # --steps-per-demo K trains each count N for K*N steps; a fixed train.max_steps beside it is refused
+    with pytest.raises(ValueError, match="--steps-per-demo sets each count's train.max_steps"):
+        main(["experiment", "demos", "--task", "CookMeat", "--demos", "1", "--perturb", "0.1", "--steps-per-demo",
+              "2", "--data-from", str(out / "data"), "--out", str(demos), *toy])
+    with pytest.raises(ValueError, match="holds out all of data.max_demos=1"):  # each count's config, before work
+        main(["experiment", "demos", "--task", "CookMeat", "--demos", "2", "1", "--perturb", "0.1",
+              "--data-from", str(out / "data"), "--out", str(demos), *toy, "data.val_demos=1"])
+    assert not demos.exists()
     assert main(["experiment", "demos", "--task", "CookMeat", "--demos", "2", "1", "--trials", "1", "--perturb",
-                 "0.1", "--data-from", str(out / "data"), "--out", str(demos), *toy]) == 0
+                 "0.1", "--steps-per-demo", "2", "--data-from", str(out / "data"), "--out", str(demos),
+                 *toy[1:]]) == 0
     study = json.loads((demos / "results.json").read_text())
     assert study["sweep"] == "demos" and study["demos"] == [2, 1] and study["episodes"] == 2
     assert [c["demos"] for c in study["cells"]] == [2, 1] and demo_file.stat().st_mtime_ns == before
+    assert study["steps_per_demo"] == 2 and [c["train_steps"] for c in study["cells"]] == [4, 2]
     windows = {}
     for n in (1, 2):
         run = demos / "runs" / f"CookMeat-lite-prism-demos{n}-seed0"
         assert json.loads((run / "policy" / "training_data.json").read_text())["demos"] == n
         windows[n] = json.loads((run / "run_info.json").read_text())["dataset_windows"]
+        assert yaml.safe_load((run / "config.yaml").read_text())["train"]["max_steps"] == 2 * n
     assert 0 < windows[1] < windows[2]  # the first demo's windows, then both demos'
     table = study["markdown"].splitlines()
-    assert table[0].startswith("| demonstrations | success |") and table[2].startswith("| 1 | ")
+    assert table[0].startswith("| demonstrations | training steps | success |")
+    assert table[2].startswith("| 1 | 2 | ") and table[3].startswith("| 2 | 4 | ")
     assert (demos / "scaling.png").stat().st_size > 0
     # --checkpoint best-val evaluates each run's lowest-validation-loss policy; it needs held-out demos
     with pytest.raises(ValueError, match="add the override data.val_demos"):

@@ -172,8 +172,8 @@ def test_max_demos_trains_on_the_first_demos_and_holds_out_of_them(tmp_path, dem
                           torch.tensor(first3.stats["action"]["mean"], dtype=torch.float32))
     with pytest.raises(ConfigError, match=r"data.max_demos=7 but .* holds 6 demonstrations: collect more"):
         Trainer(_with(_config(tmp_path, demos), data={"max_demos": 7}))
-    with pytest.raises(ConfigError, match=r"cannot hold out 2 of 2"):
-        Trainer(_with(_config(tmp_path, demos), data={"max_demos": 2, "val_demos": 2}))
+    with pytest.raises(ConfigError, match=r"data.val_demos=2 holds out all of data.max_demos=2"):  # at config time
+        _with(_config(tmp_path, demos), data={"max_demos": 2, "val_demos": 2})
     tiny = Path(__file__).parents[1] / "configs" / "tiny_cpu.yaml"
     with pytest.raises(ConfigError, match="data.max_demos must be a positive integer or null"):
         RunConfig.load(tiny, ["data.max_demos=0"])

@@ -279,15 +279,28 @@ def run_scaling(task: str, memory: list[int], out: Path, **kw) -> dict:
     return _run_sweep(task, "n", memory, out, **kw)
 
 
-def run_demo_scaling(task: str, demos: list[int], out: Path, *, episodes: int | None = None, **kw) -> dict:
+def run_demo_scaling(task: str, demos: list[int], out: Path, *, episodes: int | None = None,
+                     steps_per_demo: int | None = None, **kw) -> dict:
     """Success against the number of demonstrations: one collection of ``episodes`` (default: the
     largest count), and one run per count N on its first N demonstrations (``data.max_demos=N``),
-    so every smaller training set is a subset of the larger ones."""
+    so every smaller training set is a subset of the larger ones. ``steps_per_demo=K`` trains each
+    count for K * N steps, the same passes over the data for every count (a fixed ``train.max_steps``
+    under-trains the larger sets)."""
     episodes = max(demos) if episodes is None else episodes
     if episodes < max(demos):
         raise ValueError(f"--episodes {episodes} is fewer than the largest --demos {max(demos)}: collect at least "
                          f"{max(demos)} (leave --episodes out to collect exactly that many)")
-    return _run_sweep(task, "demos", demos, out, episodes=episodes, **kw)
+    per_cell = {}
+    if steps_per_demo is not None:
+        if steps_per_demo < 1:
+            raise ValueError(f"--steps-per-demo must be a positive number of training steps, got {steps_per_demo}")
+        fixed = [o for o in kw.get("overrides", ()) if o.split("=", 1)[0] == "train.max_steps"]
+        if fixed:
+            raise ValueError(f"{fixed[0]}: --steps-per-demo sets each count's train.max_steps (K * N); "
+                             "drop one of the two")
+        per_cell = {n: [f"train.max_steps={steps_per_demo * n}"] for n in demos}
+    return _run_sweep(task, "demos", demos, out, episodes=episodes, cell_overrides=per_cell,
+                      extra_results={"steps_per_demo": steps_per_demo}, **kw)
 
 
 def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: str = "prism",
@@ -296,7 +309,8 @@ def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: s
                overrides: list[str] = (), encoder_id: str | None = None, train_processes: int = 2,
                perturb: float = 0.0, temporal_ensemble: float | None = None, data_from: Path | None = None,
                checkpoint: str = "final", ensemble: str | None = None,
-               camera_size: int = DEFAULT_CAMERA_SIZE) -> dict:
+               camera_size: int = DEFAULT_CAMERA_SIZE, cell_overrides: dict[int, list[str]] | None = None,
+               extra_results: dict | None = None) -> dict:
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
     from .seed_ensembles import check_ensemble_choice
@@ -308,6 +322,7 @@ def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: s
     if swept:
         raise ValueError(f"{swept[0]}: the study sets {field} itself for each cell; drop the override")
     check_ensemble_choice(ensemble, seeds)
+    cell_overrides = {v: [f"{field}={v}", *(cell_overrides or {}).get(v, [])] for v in values}
     checked = check_training([policy], recipe, overrides, encoder_id)[0]
     encoder_id = checked.data.encoder_id
     check_checkpoint_choice(checkpoint, checked)
@@ -316,6 +331,8 @@ def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: s
         raise ValueError(f"memory n={max(values)} exceeds the training windows (data.memory_steps={window}): "
                          f"such a budget would never see more than {window} steps; add the override "
                          f"data.memory_steps={max(values)} so every cell trains on the same, long enough windows")
+    for v in values:  # every cell's config is valid before anything is collected
+        check_training([policy], recipe, [*overrides, *cell_overrides[v]], encoder_id)
     coords = needs_object_coords([policy])
     data_dir = data_dir_for(out, data_from, [task], variant, object_coords=coords, perturb=perturb,
                             camera_size=camera_size)
@@ -324,18 +341,18 @@ def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: s
                            object_coords=coords, perturb=perturb, camera_size=camera_size)
     runs = [(v, seed, f"{task}-{variant}-{policy}-{sweep}{v}-seed{seed}") for v in values for seed in seeds]
     configs = [run_config_for(policy, dataset, out / "runs", name, recipe=recipe, seed=seed,
-                              overrides=[*overrides, f"{field}={v}"], encoder_id=encoder_id)
+                              overrides=[*overrides, *cell_overrides[v]], encoder_id=encoder_id)
                for v, seed, name in runs]
     trained = train_in_parallel(configs, processes=train_processes)
     cells = []
-    for (v, seed, name), (final_dir, seconds_train) in zip(runs, trained):
+    for (v, seed, name), config, (final_dir, seconds_train) in zip(runs, configs, trained):
         policy_dir, extra = _selected_policy(final_dir, checkpoint)
         result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
                                                out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint),
                                                trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=0,
                                                temporal_ensemble=temporal_ensemble)
         cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval,
-                               {sweep: v, **extra}))
+                               {sweep: v, "train_steps": config.train.max_steps, **extra}))
         print(f"{sweep}={v} seed={seed}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
         write_json(out / "results.json", {"cells": cells})
     ensembles = evaluate_seed_ensembles(cells, out, ensemble, variant=variant, trials=trials, eval_seeds=eval_seeds,
@@ -346,7 +363,7 @@ def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: s
             "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "collect_perturb": perturb, "encoder_id": encoder_id, "camera_size": camera_size,
             "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint, "ensemble": ensemble,
-            "ensembles": ensembles, "data_dir": str(data_dir)}
+            "ensembles": ensembles, "data_dir": str(data_dir), **(extra_results or {})}
     md = scaling_markdown(cells, checked.data.memory_stride, sweep)
     if ensembles:
         md += f"\nThe training seeds' policies acting as one ({ensemble} of their chunks):\n\n" + \
@@ -365,9 +382,9 @@ def scaling_markdown(cells: list[dict], memory_stride: int, sweep: str = "n") ->
     the decision, and where they stopped."""
     from remembench.tasks.base import CONTROL_FREQ
 
-    first = "| memory n | history |" if sweep == "n" else "| demonstrations |"
+    first = "| memory n | history |" if sweep == "n" else "| demonstrations | training steps |"
     lines = [first + " success | reached the decision | trials reaching each milestone |",
-             "|---|" + ("---|" if sweep == "n" else "") + "---|---|---|"]
+             "|---|---|---|---|---|"]
     for v in sorted({c[sweep] for c in cells}):
         mine = [c for c in cells if c[sweep] == v]
         trials, successes = sum(c["trials"] for c in mine), sum(c["successes"] for c in mine)
@@ -378,7 +395,10 @@ def scaling_markdown(cells: list[dict], memory_stride: int, sweep: str = "n") ->
         reached = f"{sum(reached)}/{trials}" if None not in reached else "–"
         milestones = pooled_milestones(mine)[0]["milestones"]  # one policy and task in a scaling study
         steps = v * memory_stride
-        head = f"| {v} | {steps} control steps ({steps / CONTROL_FREQ:.1f} s) |" if sweep == "n" else f"| {v} |"
+        if sweep == "n":
+            head = f"| {v} | {steps} control steps ({steps / CONTROL_FREQ:.1f} s) |"
+        else:  # older results.json files lack train_steps
+            head = f"| {v} | " + "/".join(sorted({str(c.get("train_steps", "?")) for c in mine})) + " |"
         lines.append(f"{head} {success} | {reached} | "
                      + (", ".join(f"{name} {k}" for name, k in milestones.items()) or "–") + " |")
     return "\n".join(lines) + "\n"
@@ -433,7 +453,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds")
     common.add_argument("--eval-seeds", type=int, nargs="+", default=[0], help="evaluation seeds")
-    common.add_argument("--episodes", type=int, default=50, help="demonstrations per task")
+    common.add_argument("--episodes", type=int, default=50,
+                        help="demonstrations to collect per task (default 50; demos: the largest --demos)")
     common.add_argument("--trials", type=int, default=20, help="closed-loop trials per eval seed")
     common.add_argument("--variant", default="lite", choices=["lite", "full"])
     common.add_argument("--workers", type=int, default=2)
@@ -500,6 +521,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="demonstration counts; each run trains on the first N of one collection (data.max_demos=N)")
     d.add_argument("--ensemble", choices=["mean", "median"],
                    help="also evaluate, per count, the policies of all training seeds acting as one")
+    d.add_argument("--steps-per-demo", type=int, metavar="K",
+                   help="train each count N for K*N steps (train.max_steps), the same passes over the data for "
+                        "every count; default: the recipe's fixed train.max_steps for all counts, which under-trains "
+                        "the larger sets (the lite recipe is 2000 steps on 50 demonstrations: K=40)")
     d.set_defaults(episodes=None)  # collect the largest --demos unless told more (a --data-from file may hold more)
     m = sub.add_parser("merge", help="one table from several grids' results.json (a study split across machines)")
     m.add_argument("results", nargs="+", type=Path, help="results.json files written by prism experiment grid")
@@ -527,7 +552,7 @@ def run(args: argparse.Namespace) -> int:
                  select_on=tuple(args.select_on), ensemble=args.ensemble, **common)
     elif args.experiment == "demos":
         run_demo_scaling(args.task, args.demos, args.out, policy=args.policy, seeds=args.seeds,
-                         ensemble=args.ensemble, **common)
+                         ensemble=args.ensemble, steps_per_demo=args.steps_per_demo, **common)
     else:
         run_scaling(args.task, args.n, args.out, policy=args.policy, seeds=args.seeds, ensemble=args.ensemble,
                     **common)

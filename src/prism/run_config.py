@@ -168,6 +168,9 @@ class DataConfig:
         _check(isinstance(self.val_demos, int) and not isinstance(self.val_demos, bool) and self.val_demos >= 0,
                f"data.val_demos must be an integer >= 0 (demonstrations held out for validation), "
                f"got {self.val_demos!r}")
+        _check(self.max_demos is None or self.val_demos < self.max_demos,
+               f"data.val_demos={self.val_demos} holds out all of data.max_demos={self.max_demos}: at least one "
+               "demonstration must stay for training (lower data.val_demos or raise data.max_demos)")
 
     def dataset_kwargs(self, memory_steps: int, chunk_size: int, text_dim: int) -> dict[str, Any]:
         return dict(encoder_id=self.encoder_id, memory_steps=memory_steps, memory_stride=self.memory_stride,
