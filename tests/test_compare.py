@@ -67,7 +67,7 @@ def test_compare_table_and_cli(tmp_path, capsys):
     other_seed_new = _write_eval(tmp_path / "val_new", "CookMeat", [0, 1, 0, 0], seed=1)
     out = tmp_path / "cmp.json"
     assert prism_main(["compare", f"base={first}", f"val={other_seed}", f"new={second.parent}",
-                       f"val_new={other_seed_new}", "--json", str(out)]) == 0
+                       f"val_new={other_seed_new}", "--json", str(out), "--note", "2-core test box"]) == 0
     printed = capsys.readouterr().out
     assert "| base | 0.25 (1/4) |" in printed and "| new | 0.75 (3/4) |" in printed
     # each against the first on its own evaluation seeds: test with test, validation with validation
@@ -77,6 +77,9 @@ def test_compare_table_and_cli(tmp_path, capsys):
     # milestones: the union in order, n/a where an evaluation lacks one
     assert "| evaluation | first | second | late |" in printed and "| new | 3/4 | 0/4 | n/a |" in printed
     saved = json.loads(out.read_text())
+    assert saved["note"] == "2-core test box"
+    with pytest.raises(SystemExit, match="give --json PATH too"):  # a note nothing would keep
+        prism_main(["compare", str(first), "--note", "lost"])
     rows = saved["tasks"]["CookMeat"]["rows"]
     assert [r["label"] for r in rows] == ["base", "val", "new", "val_new"]
     assert [r["eval_seeds"] for r in rows] == [[0], [1], [0], [1]]

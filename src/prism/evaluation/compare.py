@@ -199,15 +199,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "first one on each set of evaluation seeds is the one the others on those seeds are "
                         "compared with")
     p.add_argument("--json", type=Path, help="also write the comparison here")
+    p.add_argument("--note", help="free text saved with the --json comparison, e.g. the machine and date the "
+                                  "evaluations ran on")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.note is not None and not args.json:
+        raise SystemExit("prism compare: --note is saved with the --json comparison; give --json PATH too")
     try:
         result = compare([load_evaluation(spec) for spec in args.evaluations])
     except CompareError as e:
         raise SystemExit(f"prism compare: {e}") from None
     print(markdown(result))
     if args.json:
-        write_json(args.json, {"evaluations": list(args.evaluations), **result})
+        write_json(args.json, {"evaluations": list(args.evaluations),
+                               **({"note": args.note} if args.note is not None else {}), **result})
         print(f"wrote {args.json}")
     return 0
