@@ -274,6 +274,11 @@ def evaluate_seed_ensembles(cells: list[dict], out: Path, reduce: str, *, varian
 SWEEPS = {"n": "model.memory_steps", "demos": "data.max_demos"}  # a scaling study's cell field -> override
 
 
+def _overrides_of(overrides, key: str) -> list[str]:
+    """The ``key=value`` overrides that set ``key``."""
+    return [o for o in overrides if o.split("=", 1)[0] == key]
+
+
 def run_scaling(task: str, memory: list[int], out: Path, **kw) -> dict:
     """Success against memory n: one run per budget n (``model.memory_steps=n``), on the same windows."""
     return _run_sweep(task, "n", memory, out, **kw)
@@ -294,7 +299,7 @@ def run_demo_scaling(task: str, demos: list[int], out: Path, *, episodes: int | 
     if steps_per_demo is not None:
         if steps_per_demo < 1:
             raise ValueError(f"--steps-per-demo must be a positive number of training steps, got {steps_per_demo}")
-        fixed = [o for o in kw.get("overrides", ()) if o.split("=", 1)[0] == "train.max_steps"]
+        fixed = _overrides_of(kw.get("overrides", ()), "train.max_steps")
         if fixed:
             raise ValueError(f"{fixed[0]}: --steps-per-demo sets each count's train.max_steps (K * N); "
                              "drop one of the two")
@@ -318,11 +323,11 @@ def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: s
     if not values or min(values) < 1:
         raise ValueError(f"a scaling study needs positive values to sweep, got {values}")
     field = SWEEPS[sweep]
-    swept = [o for o in overrides if o.split("=", 1)[0] == field]
+    swept = _overrides_of(overrides, field)
     if swept:
         raise ValueError(f"{swept[0]}: the study sets {field} itself for each cell; drop the override")
     check_ensemble_choice(ensemble, seeds)
-    cell_overrides = {v: [f"{field}={v}", *(cell_overrides or {}).get(v, [])] for v in values}
+    per_cell = {v: [f"{field}={v}", *(cell_overrides or {}).get(v, [])] for v in values}  # each cell's overrides
     checked = check_training([policy], recipe, overrides, encoder_id)[0]
     encoder_id = checked.data.encoder_id
     check_checkpoint_choice(checkpoint, checked)
@@ -332,7 +337,7 @@ def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: s
                          f"such a budget would never see more than {window} steps; add the override "
                          f"data.memory_steps={max(values)} so every cell trains on the same, long enough windows")
     for v in values:  # every cell's config is valid before anything is collected
-        check_training([policy], recipe, [*overrides, *cell_overrides[v]], encoder_id)
+        check_training([policy], recipe, [*overrides, *per_cell[v]], encoder_id)
     coords = needs_object_coords([policy])
     data_dir = data_dir_for(out, data_from, [task], variant, object_coords=coords, perturb=perturb,
                             camera_size=camera_size)
@@ -341,7 +346,7 @@ def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: s
                            object_coords=coords, perturb=perturb, camera_size=camera_size)
     runs = [(v, seed, f"{task}-{variant}-{policy}-{sweep}{v}-seed{seed}") for v in values for seed in seeds]
     configs = [run_config_for(policy, dataset, out / "runs", name, recipe=recipe, seed=seed,
-                              overrides=[*overrides, *cell_overrides[v]], encoder_id=encoder_id)
+                              overrides=[*overrides, *per_cell[v]], encoder_id=encoder_id)
                for v, seed, name in runs]
     trained = train_in_parallel(configs, processes=train_processes)
     cells = []
@@ -397,8 +402,8 @@ def scaling_markdown(cells: list[dict], memory_stride: int, sweep: str = "n") ->
         steps = v * memory_stride
         if sweep == "n":
             head = f"| {v} | {steps} control steps ({steps / CONTROL_FREQ:.1f} s) |"
-        else:  # older results.json files lack train_steps
-            head = f"| {v} | " + "/".join(sorted({str(c.get("train_steps", "?")) for c in mine})) + " |"
+        else:  # every seed of a count trains as long; older results.json files lack train_steps
+            head = f"| {v} | {mine[0].get('train_steps', '?')} |"
         lines.append(f"{head} {success} | {reached} | "
                      + (", ".join(f"{name} {k}" for name, k in milestones.items()) or "–") + " |")
     return "\n".join(lines) + "\n"
