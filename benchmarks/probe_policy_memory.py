@@ -10,7 +10,8 @@ from it
 
 - while the cue is in view (``cue``): the policy sees it at all;
 - after the cue's last sight and before the decision (``carry``): it is kept;
-- at decision steps, before the expert commits (``decision``): it is there when it is needed?
+- at the calls whose actions execute a decision step, before the expert commits (``decision``): it
+  is there when it is needed?
 
 A memory checkpoint that fails its rollouts with decision-step accuracy near chance does not
 carry (or bind) the cue; one near 1 carries it and fails downstream, in the head or the
@@ -129,6 +130,17 @@ def head_inputs(checkpoint: Path, dataset: Path, demos: list[str]) -> tuple[dict
     return out, info
 
 
+def call_phases(phase: np.ndarray, steps: np.ndarray, stride: int) -> np.ndarray:
+    """The phase of each policy call at control steps ``steps``: a call whose executed actions (its
+    step and the stride - 1 after it) include a decision step is a decision call, even when the
+    decision window is shorter than the stride and falls between calls; otherwise its own step's phase."""
+    out = phase[steps].copy()
+    for j, t in enumerate(steps):
+        if (phase[t:t + stride] == 2).any():
+            out[j] = 2
+    return out
+
+
 def _score(samples: list[tuple[np.ndarray, int, int]]) -> dict:
     row = {"samples": len(samples), "demos": len({g for _, _, g in samples})}
     if row["demos"] >= 5:  # the grouped 5-fold split needs a demo per fold
@@ -146,8 +158,9 @@ def probe_checkpoint(checkpoint: Path, dataset: Path, demos: list[str], labels: 
     for gi, d in enumerate(demos):
         steps, feats = reps[d]
         lab = labels[d]
+        phase = call_phases(lab["phase"], steps, info["memory_stride"])
         for p in by_phase:
-            for j in np.flatnonzero(lab["phase"][steps] == p)[::every]:
+            for j in np.flatnonzero(phase == p)[::every]:
                 sample = (feats[j], int(lab["memory_class"][steps[j]]), gi)
                 by_phase[p].append(sample)
                 if p == 1:
@@ -219,7 +232,7 @@ def main() -> None:
                            "num_choices": k, "chance": 1.0 / k, "every": args.every, "carry_bin": args.carry_bin,
                            "results": results})
     png = args.json.with_suffix(".png")
-    plot(results, 1.0 / k, png, f"{meta['task']}-{meta['variant']}: {len(demos)} held-out demonstrations")
+    plot(results, 1.0 / k, png, f"{meta['task']}-{meta['variant']}: demonstrations {demos[0]} to {demos[-1]}")
     print(f"wrote {args.json} and {png}")
 
 

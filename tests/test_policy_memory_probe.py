@@ -101,7 +101,8 @@ def _synthetic(n_demos: int = 30, seed: int = 0):
 
 def test_probe_reads_the_class_where_it_is_held_and_not_after(monkeypatch):
     keys, labels, reps = _synthetic()
-    monkeypatch.setattr(probe, "head_inputs", lambda ck, ds, demos: (reps, {"policy": "fake", "memory_steps": 1}))
+    monkeypatch.setattr(probe, "head_inputs", lambda ck, ds, demos: (reps, {"policy": "fake", "memory_steps": 1,
+                                                                                "memory_stride": 4}))
     r = probe.probe_checkpoint("run", "data", keys, labels, carry_bin=32)
     ph = r["phases"]
     assert ph["cue"]["accuracy"] > 0.95 and ph["decision"]["accuracy"] < 0.6
@@ -109,6 +110,14 @@ def test_probe_reads_the_class_where_it_is_held_and_not_after(monkeypatch):
     curve = r["carry_by_time"]
     assert [(c["since_from"], c["since_to"]) for c in curve] == [(1, 32), (33, 64)]
     assert curve[0]["accuracy"] > 0.95 and curve[1]["accuracy"] < 0.6
+
+
+def test_a_call_is_a_decision_call_when_its_actions_execute_a_decision_step():
+    #                 cue.....  carry......  decision (shorter than the stride, between two calls)
+    phase = np.array([0, 0, 0, 0, 1, 1, 1, 1, 1, 2, 2, -1, -1, -1, -1, -1])
+    steps = np.arange(0, 16, 4)
+    assert probe.call_phases(phase, steps, 4).tolist() == [0, 1, 2, -1]
+    assert probe.call_phases(phase, steps, 1).tolist() == [0, 1, 1, -1]  # stride 1: only the step itself
 
 
 def test_too_few_held_out_demos_are_refused(demos):
