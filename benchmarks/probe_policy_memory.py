@@ -91,7 +91,11 @@ def phase_labels(dataset: Path, demos: list[str]) -> tuple[dict[str, dict[str, n
     return out, k, meta0
 
 
-def head_inputs(checkpoint: Path, dataset: Path, demos: list[str]) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict]:
+Steps = np.ndarray  # control steps of a demo's policy calls
+Features = np.ndarray  # (calls, d_model): the representation the action head reads at each call
+
+
+def head_inputs(checkpoint: Path, dataset: Path, demos: list[str]) -> tuple[dict[str, tuple[Steps, Features]], dict]:
     """Per demo: (control steps of its memory steps 0, s, 2s, ..., the representation the head reads there)."""
     from prism.data.sampler import HistoryDataset
     from prism.encoders.text import encoder_of_id
@@ -222,8 +226,8 @@ def main() -> None:
         r = probe_checkpoint(ck, args.dataset, demos, labels, args.every, args.carry_bin)
         r["label"] = args.labels[i] if args.labels else f"{r['policy']} n={r['memory_steps']}"
         results.append(r)
-        cells = "  ".join(f"{ph} {row.get('accuracy', float('nan')):.2f} ({row['samples']} samples / {row['demos']} demos)"
-                          for ph, row in r["phases"].items())
+        cells = "  ".join(f"{ph} {row.get('accuracy', float('nan')):.2f} "
+                          f"({row['samples']} samples / {row['demos']} demos)" for ph, row in r["phases"].items())
         print(f"{r['label']:<24s} {cells}", flush=True)
         print(" " * 25 + "carry: " + "  ".join(f"{c['since_from']}-{c['since_to']}: {c['accuracy']:.2f}"
                                                for c in r["carry_by_time"]), flush=True)

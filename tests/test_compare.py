@@ -9,7 +9,7 @@ import pytest
 
 from prism.cli import main as prism_main
 from prism.evaluate import write_report
-from prism.evaluation.compare import (CompareError, compare, load_evaluation, markdown, mcnemar_exact_p,
+from prism.evaluation.compare import (CompareError, compare, figure, load_evaluation, markdown, mcnemar_exact_p,
                                       paired_difference, wilson_interval)
 from prism.evaluation.runner import RolloutConfig, RolloutResult, TrialResult
 
@@ -86,6 +86,25 @@ def test_compare_table_and_cli(tmp_path, capsys):
     assert [(d["label"], d["first"]) for d in saved["tasks"]["CookMeat"]["against_first"]] == \
         [("new", "base"), ("val_new", "val")]
     assert rows[0]["interval95"] == pytest.approx(list(wilson_interval(1, 4)))
+
+
+def test_compare_plot_draws_each_rate_with_its_interval(tmp_path):
+    base = _write_eval(tmp_path / "base", "CookMeat", [1, 0, 0, 0])
+    new = _write_eval(tmp_path / "new", "CookMeat", [1, 1, 1, 0])
+    oil = _write_eval(tmp_path / "oil", "RetrieveOil", [0, 0])
+    result = compare([load_evaluation(f"base={base}"), load_evaluation(f"new={new}"), load_evaluation(f"oil={oil}")])
+    fig = figure(result)
+    cook, retrieve = fig.axes
+    assert cook.get_title(loc="left") == "CookMeat" and retrieve.get_title(loc="left") == "RetrieveOil"
+    assert [t.get_text() for t in cook.get_yticklabels()] == ["new", "base"]  # the first on top
+    assert [b.get_width() for b in cook.patches] == pytest.approx([0.75, 0.25])
+    lo, hi = wilson_interval(3, 4)
+    segments = cook.collections[0].get_segments()  # the error bars, in bar order
+    assert [segments[0][0][0], segments[0][1][0]] == pytest.approx([lo, hi])
+    assert [b.get_width() for b in retrieve.patches] == [0.0]
+    out = tmp_path / "plots" / "cmp.png"
+    assert prism_main(["compare", f"base={base}", f"new={new}", "--plot", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_compare_means_over_tasks_and_unshared_tasks(tmp_path):

@@ -1,6 +1,6 @@
 """Put closed-loop evaluations side by side, with how sure each number is.
 
-    prism compare base=runs/a/eval/eval.json new=runs/b/eval/eval.json [--json PATH]
+    prism compare base=runs/a/eval/eval.json new=runs/b/eval/eval.json [--json PATH] [--plot PNG]
 
 Each EVAL is an evaluation's JSON (``prism eval --json``, or the eval.json that ``prism experiment``
 and ``prism quickstart`` write) or a folder holding its eval.json, optionally named ``LABEL=EVAL``.
@@ -12,6 +12,7 @@ the first one on the same evaluation seeds and variant (``prism eval`` runs the 
 seeds both ran, pairs where only one of the two succeeded are counted and an exact two-sided
 McNemar test says how often chance alone would split them that unevenly. With 20 trials a
 Wilson interval reaches up to +-0.2; a difference the test puts at p > 0.05 is not told apart from noise.
+``--plot`` draws the same rows: one panel per task, each evaluation's success with its interval.
 """
 
 from __future__ import annotations
@@ -193,12 +194,52 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def figure(result: dict):
+    """One panel per task: a bar per evaluation (its success) with the 95% Wilson interval as error bar."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(result["tasks"].items())
+    heights = [0.6 + 0.35 * len(entry["rows"]) for _, entry in tasks]
+    fig, axes = plt.subplots(len(tasks), 1, figsize=(7.5, sum(heights) + 0.4), squeeze=False,
+                             gridspec_kw={"height_ratios": heights})
+    for ax, (task, entry) in zip(axes[:, 0], tasks):
+        rows = entry["rows"][::-1]  # the first evaluation on top
+        y = list(range(len(rows)))
+        rate = [r["success"] for r in rows]
+        lo = [r["success"] - r["interval95"][0] for r in rows]
+        hi = [r["interval95"][1] - r["success"] for r in rows]
+        ax.barh(y, rate, xerr=[lo, hi], color="tab:blue", alpha=0.8, capsize=3, ecolor="black")
+        for yi, r in zip(y, rows):
+            ax.text(1.02, yi, f"{r['successes']}/{r['trials']}", va="center", fontsize=8)
+        ax.set_yticks(y, [r["label"] for r in rows], fontsize=8)
+        ax.set_xlim(0, 1)
+        ax.set_title(task, fontsize=10, loc="left")
+    axes[-1, 0].set_xlabel("success (bars: 95% Wilson interval)")
+    fig.tight_layout()
+    return fig
+
+
+def save_plot(result: dict, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig = figure(result)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("evaluations", nargs="+", metavar="EVAL",
                    help="an evaluation JSON or a folder with eval.json, optionally LABEL=EVAL; per task, the "
                         "first one on each set of evaluation seeds is the one the others on those seeds are "
                         "compared with")
     p.add_argument("--json", type=Path, help="also write the comparison here")
+    p.add_argument("--plot", type=Path, help="also draw the comparison here (PNG): success with its interval, "
+                                             "one panel per task")
     p.add_argument("--note", help="free text saved with the --json comparison, e.g. the machine and date the "
                                   "evaluations ran on")
 
@@ -215,4 +256,6 @@ def run(args: argparse.Namespace) -> int:
         write_json(args.json, {"evaluations": list(args.evaluations),
                                **({"note": args.note} if args.note is not None else {}), **result})
         print(f"wrote {args.json}")
+    if args.plot:
+        print(f"wrote {save_plot(result, args.plot)}")
     return 0
