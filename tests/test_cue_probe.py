@@ -80,12 +80,9 @@ def test_ridge_probe_reads_a_visible_class_and_not_a_hidden_one():
     assert probe.ridge_probe_accuracy(noise, y, groups) < 0.6  # held-out episodes: near chance (1/3)
 
 
-def test_probe_end_to_end_on_collected_demos(tmp_path):
+def test_probe_end_to_end_on_collected_demos(retrievefruit_demos):
     """collect -> feature cache -> replay labels -> probe: every phase reports its samples and scores."""
-    from remembench.collect import collect
-
-    data = collect(TASK, 3, tmp_path / "rf.hdf5", seed=1, camera_size=32, progress=False, perturb=0.15)
-    r = probe.probe(data, "patch4", every=16)
+    r = probe.probe(retrievefruit_demos, "patch4", every=16)
     assert r["task"] == TASK and r["demos"] == 3 and r["chance"] == 1 / 3
     gap = r["cue_to_decision_steps"]
     assert 0 < gap["min"] <= gap["median"] <= gap["max"] < 420

@@ -19,12 +19,8 @@ TASK = "RetrieveFruit"
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    from remembench.collect import collect
-
-    path = collect(TASK, 2, tmp_path_factory.mktemp("pm") / "rf.hdf5", seed=1, camera_size=32, progress=False,
-                   perturb=0.15)
-    return path, ["demo_0", "demo_1"]
+def demos(retrievefruit_demos):
+    return retrievefruit_demos, ["demo_0", "demo_1"]
 
 
 def test_phases_follow_each_other_and_carry_counts_from_the_last_sight(demos):
