@@ -37,16 +37,13 @@ def _predict(policy, item: dict, task: torch.Tensor) -> torch.Tensor:
 
 
 def probe(dataset: Path, checkpoint: Path, durations: list[float], window: int) -> dict:
-    from prism.data.sampler import HistoryDataset
     from prism.encoders.text import encode_instructions, encoder_of_id
     from prism.evaluate import Checkpoint
 
     ck = Checkpoint.load(checkpoint)
     policy = ck.policy.eval()
     encoder = encoder_of_id(ck.adapter.text_encoder)
-    ds = HistoryDataset(dataset, encoder_id=ck.adapter.encoder_id, memory_steps=window, memory_stride=ck.memory_stride,
-                        chunk_size=policy.config.chunk_size, text_dim=policy.config.text_dim, windows="cover",
-                        in_memory=True, text_encoder=encoder)
+    ds = ck.history_dataset(dataset, window, in_memory=True)
     with h5py.File(dataset, "r") as f:
         meta = {d: json.loads(f[f"data/{d}"].attrs["ep_meta"]) for d in f["data"]}
     first = {}

@@ -70,15 +70,11 @@ def _motion(chunks: torch.Tensor, dims: list[int]) -> np.ndarray:
 
 def probe(dataset: Path, checkpoint: Path, window: int, dims: list[int], hold: float, move: float,
           min_hold: int) -> dict:
-    from prism.data.sampler import HistoryDataset
-    from prism.encoders.text import encoder_of_id
     from prism.evaluate import Checkpoint
 
     ck = Checkpoint.load(checkpoint)
     policy = ck.policy.eval()
-    ds = HistoryDataset(dataset, encoder_id=ck.adapter.encoder_id, memory_steps=window, memory_stride=ck.memory_stride,
-                        chunk_size=policy.config.chunk_size, text_dim=policy.config.text_dim, windows="cover",
-                        in_memory=True, text_encoder=encoder_of_id(ck.adapter.text_encoder))
+    ds = ck.history_dataset(dataset, window, in_memory=True)
     with h5py.File(dataset, "r") as f:
         meta = {d: json.loads(f[f"data/{d}"].attrs["ep_meta"]) for d in f["data"]}
     last = {}  # per demo, the window that ends latest: with the demo shorter than a window, it holds all of it

@@ -97,8 +97,6 @@ Features = np.ndarray  # (calls, d_model): the representation the action head re
 
 def head_inputs(checkpoint: Path, dataset: Path, demos: list[str]) -> tuple[dict[str, tuple[Steps, Features]], dict]:
     """Per demo: (control steps of its memory steps 0, s, 2s, ..., the representation the head reads there)."""
-    from prism.data.sampler import HistoryDataset
-    from prism.encoders.text import encoder_of_id
     from prism.evaluate import Checkpoint
 
     ck = Checkpoint.load(checkpoint)
@@ -109,11 +107,7 @@ def head_inputs(checkpoint: Path, dataset: Path, demos: list[str]) -> tuple[dict
     # one window spans a whole demo: the banded attention mask keeps each step to the policy's own n
     # memory steps, so this equals streaming (PrismPolicy's docstring), and it is one forward per demo
     window = math.ceil(longest / s) + 1
-    ds = HistoryDataset(dataset, encoder_id=ck.adapter.encoder_id, memory_steps=window, memory_stride=s,
-                        chunk_size=policy.config.chunk_size, text_dim=policy.config.text_dim,
-                        state_keys=ck.adapter.state_keys, cameras=ck.adapter.cameras,
-                        text_encoder=encoder_of_id(ck.adapter.text_encoder) if ck.adapter.text_encoder else None,
-                        windows="cover", demos=demos)
+    ds = ck.history_dataset(dataset, window, demos=demos)
     out = {}
     for i in range(len(ds)):
         d, t = ds.window(i)

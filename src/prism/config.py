@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -78,6 +79,14 @@ class PolicyConfig:
                          demonstrations instead of averaging them
       head_components    components of the "gmm" / "wta" heads
       head_hidden        hidden width of the 2-layer action-chunk MLP
+    Privileged diagnostic (off by default; never part of a benchmark entry)
+      memory_label_weight  weight of an auxiliary cross-entropy that asks a linear head to read
+                         the episode's memory class (``memory_class``: ReMemBench's ep_meta
+                         label, e.g. which drawer holds the named bottle) off the action head's
+                         input at every step. It tells apart "the memory cannot hold the cue"
+                         from "behaviour cloning does not teach it to": the label is
+                         privileged, so a policy trained with it is a diagnostic, not a result
+      memory_classes     number of memory classes (from the data: ``data.memory_labels=true``)
     """
 
     state_dim: int = 16
@@ -106,6 +115,8 @@ class PolicyConfig:
     loss: str = "l1"
     head_components: int = 5
     head_hidden: int = 512
+    memory_label_weight: float = 0.0
+    memory_classes: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.cameras, str):
@@ -137,6 +148,10 @@ class PolicyConfig:
                f"prev_action_drop must be in [0, 1], got {self.prev_action_drop}")
         _check(0.0 <= self.dropout < 1.0, f"dropout must be in [0, 1), got {self.dropout}")
         _check(self.ffn_mult > 0, f"ffn_mult must be > 0, got {self.ffn_mult}")
+        _check(isinstance(self.memory_classes, int) and not isinstance(self.memory_classes, bool)
+               and self.memory_classes >= 0, f"memory_classes must be an integer >= 0, got {self.memory_classes!r}")
+        _check(math.isfinite(self.memory_label_weight) and self.memory_label_weight >= 0,
+               f"memory_label_weight must be a finite number >= 0, got {self.memory_label_weight}")
 
     # Derived sizes -------------------------------------------------------------------------
     @property

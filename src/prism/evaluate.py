@@ -85,6 +85,21 @@ class Checkpoint:
         size = info.get("camera_size")
         return cls(path, policy, adapter, stride, list(info.get("tasks", [])), int(size) if size else None)
 
+    def history_dataset(self, path: str | Path, memory_steps: int, **kwargs: Any):
+        """``path``'s demonstrations as this checkpoint reads them: its encoder (cached features or
+        pixels), memory stride, state keys, cameras, instruction encoder and chunk size, in
+        ``memory_steps``-step "cover" windows (offline analysis: probes teacher-force held-out
+        demonstrations through the policy). ``kwargs`` go to HistoryDataset (e.g. ``demos``)."""
+        from .data.sampler import HistoryDataset
+        from .encoders.text import encoder_of_id
+
+        a, cfg = self.adapter, self.policy.config
+        text = encoder_of_id(a.text_encoder) if a.text_encoder else None
+        options = dict(encoder_id=a.encoder_id, memory_steps=memory_steps, memory_stride=self.memory_stride,
+                       chunk_size=cfg.chunk_size, text_dim=cfg.text_dim, state_keys=list(a.state_keys),
+                       cameras=list(a.cameras), text_encoder=text, windows="cover")
+        return HistoryDataset(path, **{**options, **kwargs})
+
     def check_task(self, task: str, allow_other: bool = False) -> None:
         if self.tasks and task not in self.tasks and not allow_other:
             raise EvaluationError(f"checkpoint {self.path} was trained on {self.tasks}, not on {task!r}; "

@@ -146,6 +146,9 @@ class DataConfig:
     # one large collection serves a study of how success grows with the number of demonstrations.
     # data.val_demos are held out of these
     max_demos: int | None = None
+    # give each window its episode's memory class (ReMemBench ep_meta['memory_class']) for the
+    # privileged diagnostic loss model.memory_label_weight; off for every benchmark entry
+    memory_labels: bool = False
 
     def __post_init__(self) -> None:
         _check(isinstance(self.path, str), f"data.path must be a string, got {self.path!r}")
@@ -181,7 +184,8 @@ class DataConfig:
                     # only when set, so a custom dataset needs just the interface's arguments
                     **({"text_encoder": self.text_encoder} if self.text_encoder is not None else {}),
                     **({"cache_dir": self.cache_dir} if self.cache_dir is not None else {}),
-                    **({"rebuild_cache": True} if self.rebuild_cache else {}))
+                    **({"rebuild_cache": True} if self.rebuild_cache else {}),
+                    **({"memory_labels": True} if self.memory_labels else {}))
 
 
 @dataclass
@@ -292,6 +296,10 @@ class RunConfig:
                f"name must be a folder name without '/', got {self.name!r}")
         _check(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0,
                f"seed must be an integer >= 0, got {self.seed!r}")
+        weight = self.model.overrides.get("memory_label_weight", 0.0)
+        _check(not weight or self.data.memory_labels,
+               f"model.memory_label_weight={weight} trains on each episode's memory class: set "
+               "data.memory_labels=true too (ReMemBench data records it)")
 
     @property
     def run_dir(self) -> Path:

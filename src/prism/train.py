@@ -59,7 +59,7 @@ RESUMABLE_CHANGES = ("output_dir", "data.num_workers", "train.log_every", "train
                      "train.threads", "train.val_every")
 # What the dataset must say about the observation layout (HistoryDataset.policy_overrides()).
 DATA_LAYOUT_KEYS = ("state_dim", "action_dim", "cameras", "tokens_per_camera", "feature_dim", "image_size",
-                    "num_objects")
+                    "num_objects", "memory_classes")
 
 
 # ---------------------------------------------------------------------- data --------------

@@ -113,14 +113,17 @@ class HistoryDataset(Dataset):
     ``prism.encoders.text``) picks the instruction embedding; afterwards the attribute
     ``text_encoder`` holds its id. ``demos`` (demo keys) reads only those demonstrations, in the
     file's order, statistics included (a training/validation split). ``window(i)`` says where
-    window i ends.
+    window i ends. ``memory_labels`` adds ``memory_class`` (the episode's ReMemBench memory class,
+    ``ep_meta['memory_class']``) to every item, for PolicyConfig.memory_label_weight: a privileged
+    diagnostic label, never an observation.
     """
 
     def __init__(self, path: str | Path, *, encoder_id: str | None = None, memory_steps: int,
                  memory_stride: int = 1, chunk_size: int = 32, state_keys: list[str] | None = None,
                  cameras: list[str] | None = None, text_dim: int = 384, in_memory: bool = False,
                  window_stride: int = 1, windows: str = "every-step", cache_dir: str | Path | None = None,
-                 rebuild_cache: bool = False, text_encoder: str | None = None, demos: list[str] | None = None):
+                 rebuild_cache: bool = False, text_encoder: str | None = None, demos: list[str] | None = None,
+                 memory_labels: bool = False):
         self.path = Path(path)
         self.encoder_id = encoder_id
         self.memory_steps = _positive_int("memory_steps", memory_steps)
@@ -160,6 +163,7 @@ class HistoryDataset(Dataset):
                 raise ValueError(f"{self.path}: state_keys {bad} are not obs keys; obs keys: {f.obs_keys}")
             self._load_lowdim(f)
             instructions = [f.instruction(d) for d in self.demo_keys]
+            self._memory_class = self._read_memory_classes(f) if memory_labels else None
             dataset_hash = f.content_hash() if encoder_id is not None else None
             self._image_shape = None
             if encoder_id is None and self.cameras:
@@ -241,6 +245,17 @@ class HistoryDataset(Dataset):
         self._coords = np.concatenate(coords) if with_coords else None
         self._coords_pad = np.concatenate(coords_pad) if with_coords else None
         self.num_objects = int(self._coords.shape[1]) if with_coords else None
+
+    def _read_memory_classes(self, f) -> np.ndarray:
+        classes = []
+        for d in self.demo_keys:
+            value = f.ep_meta(d).get("memory_class")
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise ValueError(f"{self.path}: {d} has no memory label (ep_meta['memory_class'] is {value!r}); "
+                                 "data.memory_labels needs demonstrations collected by `remembench collect`, "
+                                 "which records each episode's memory class")
+            classes.append(int(value))
+        return np.array(classes, dtype=np.int64)
 
     def _load_resident(self) -> dict[tuple[int, str], np.ndarray]:
         out = {}
@@ -337,6 +352,8 @@ class HistoryDataset(Dataset):
             "observation.previous_action_is_pad": torch.tensor(previous_pad),
             "task": self._task_embeddings[int(self._demo_task[d])].clone(),
         }
+        if self._memory_class is not None:
+            item["memory_class"] = torch.tensor(int(self._memory_class[d]))
         if self._coords is not None:  # padding steps: zeros, every object marked missing
             coords = np.zeros((T, self.num_objects, 2), np.float32)
             coords[pads:] = self._coords[off + real]
@@ -387,6 +404,8 @@ class HistoryDataset(Dataset):
             out["image_size"] = self.image_size
         if self.num_objects is not None:
             out["num_objects"] = self.num_objects
+        if self._memory_class is not None:
+            out["memory_classes"] = max(2, int(self._memory_class.max()) + 1)
         return out
 
     def observation_adapter(self) -> ObservationAdapter:

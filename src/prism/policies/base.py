@@ -26,7 +26,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
-from ..config import PolicyConfig
+from ..config import ConfigError, PolicyConfig
 from ..nn.heads import ActionChunkHead, bc_loss
 
 
@@ -175,6 +175,13 @@ class Policy(nn.Module):
         self.normalizer = Normalizer(config)
         self.head = ActionChunkHead(config.d_model, config.head_hidden, config.chunk_size, config.action_dim,
                                     loss=config.loss, components=config.head_components)
+        # privileged diagnostic (PolicyConfig.memory_label_weight): reads the memory class off the head's input
+        if config.memory_label_weight > 0 and config.memory_classes < 2:
+            raise ConfigError(f"memory_label_weight={config.memory_label_weight} needs memory_classes >= 2 (got "
+                              f"{config.memory_classes}): train with data.memory_labels=true, which reads them "
+                              "from ReMemBench data")
+        self.memory_label_head = (nn.Linear(config.d_model, config.memory_classes)
+                                  if config.memory_label_weight > 0 else None)
         self._memory: Any = None
         self._t = 0
         self._batch_size = 0
@@ -315,11 +322,38 @@ class Policy(nn.Module):
         for name, aux in self.auxiliary_loss(feats, batch, ~step_pad).items():
             loss = loss + aux
             metrics[name] = float(aux.detach())
+        if self.memory_label_head is not None:
+            label_loss, accuracy = self.memory_label_loss(feats, batch, ~step_pad)
+            loss = loss + cfg.memory_label_weight * label_loss
+            metrics.update(memory_label_loss=float(label_loss.detach()), memory_label_accuracy=accuracy)
         with torch.no_grad():
             err = (self.normalizer.unaction(pred) - target).abs().mean(-1)
             metrics["action_l1"] = float((err * valid).sum() / valid.sum().clamp_min(1))
         metrics["loss"] = float(loss.detach())
         return loss, metrics
+
+    def memory_label_loss(self, features: Tensor, batch: Mapping[str, Any], valid_steps: Tensor) -> tuple[Tensor, float]:
+        """Cross-entropy of the episode's memory class read off every valid step's features, and its
+        accuracy. Rows labelled -1 (no label) are left out."""
+        if "memory_class" not in batch:
+            raise BatchError("memory_label_weight > 0 needs the key 'memory_class' (B,) of episode memory classes: "
+                             "train with data.memory_labels=true on ReMemBench data")
+        b, t = valid_steps.shape
+        labels = batch["memory_class"]
+        if not isinstance(labels, Tensor) or tuple(labels.shape) != (b,) or labels.is_floating_point():
+            raise BatchError(f"'memory_class' has shape {_shape(labels)}, expected ({b},) integers (-1: no label)")
+        labels = labels.to(features.device, torch.long)
+        k = self.config.memory_classes
+        if bool(((labels < -1) | (labels >= k)).any()):
+            raise BatchError(f"'memory_class' holds {sorted(set(labels.tolist()))}, outside -1..{k - 1} "
+                             f"(memory_classes={k})")
+        keep = valid_steps & (labels >= 0)[:, None]
+        logits = self.memory_label_head(features[keep])
+        if logits.shape[0] == 0:  # no labelled step in this batch: nothing to learn (and a finite metric)
+            return features.sum() * 0.0, 0.0
+        target = labels[:, None].expand(b, t)[keep]
+        accuracy = float((logits.detach().argmax(-1) == target).float().mean())
+        return nn.functional.cross_entropy(logits, target), accuracy
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: Mapping[str, Any]) -> Tensor:

@@ -1,0 +1,141 @@
+"""The privileged memory-label loss (PolicyConfig.memory_label_weight, data.memory_labels): the
+dataset hands each window its episode's memory class, the loss is a cross-entropy over unpadded
+steps, its gradient teaches the backbone to carry a class seen once, and misuse is refused."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import h5py
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _features_helpers import write_demo_file  # noqa: E402
+from _policy_helpers import random_batch  # noqa: E402
+
+from prism.config import ConfigError  # noqa: E402
+from prism.data.sampler import HistoryDataset  # noqa: E402
+from prism.policies.base import BatchError  # noqa: E402
+from prism.policies.registry import load_policy, make_policy  # noqa: E402
+from prism.run_config import RunConfig  # noqa: E402
+
+torch.set_num_threads(1)
+TINY = dict(d_model=32, n_layers=3, n_heads=2, head_hidden=32, state_dim=3, action_dim=2, cameras=(),
+            chunk_size=2, text_dim=8, memory_steps=8, use_language=False)
+
+
+def _label(path: Path, classes: dict[str, int]) -> Path:
+    with h5py.File(path, "r+") as f:
+        for demo, value in classes.items():
+            meta = json.loads(f["data"][demo].attrs["ep_meta"])
+            f["data"][demo].attrs["ep_meta"] = json.dumps({**meta, "memory_class": value})
+    return path
+
+
+def _ds(path, **kw):
+    return HistoryDataset(path, memory_steps=4, memory_stride=2, chunk_size=3, text_dim=32, **kw)
+
+
+def test_every_window_carries_its_episodes_memory_class(tmp_path):
+    path = _label(write_demo_file(tmp_path / "d.hdf5", lengths=(9, 6, 5)), {"demo_0": 2, "demo_1": 0, "demo_2": 2})
+    ds = _ds(path, memory_labels=True)
+    for i in range(len(ds)):
+        demo, _ = ds.window(i)
+        assert int(ds[i]["memory_class"]) == {"demo_0": 2, "demo_1": 0, "demo_2": 2}[demo]
+    assert ds.policy_overrides()["memory_classes"] == 3
+    batch = next(iter(DataLoader(ds, batch_size=4)))
+    assert batch["memory_class"].shape == (4,) and batch["memory_class"].dtype == torch.int64
+    plain = _ds(path)
+    assert "memory_class" not in plain[0] and "memory_classes" not in plain.policy_overrides()
+
+
+def test_data_without_memory_labels_is_refused_by_name(tmp_path):
+    path = _label(write_demo_file(tmp_path / "d.hdf5", lengths=(5, 5)), {"demo_0": 1})
+    with pytest.raises(ValueError, match=r"demo_1 has no memory label.*remembench collect"):
+        _ds(path, memory_labels=True)
+
+
+def test_loss_is_the_cross_entropy_over_unpadded_labelled_steps():
+    torch.manual_seed(0)
+    policy = make_policy("prism", **TINY, memory_label_weight=0.5, memory_classes=3).eval()
+    batch = random_batch(policy.config, batch_size=3, steps=5)
+    pad = torch.zeros(3, 5, dtype=torch.bool)
+    pad[0, :2] = True
+    batch["observation.state_is_pad"] = pad
+    batch["memory_class"] = torch.tensor([1, -1, 2])       # the second row has no label
+    loss, metrics = policy(batch)
+    feats, _ = policy._encode_batch(batch)
+    logits = policy.memory_label_head(torch.cat([feats[0, 2:], feats[2]]))
+    expected = torch.nn.functional.cross_entropy(logits, torch.tensor([1] * 3 + [2] * 5))
+    assert metrics["memory_label_loss"] == pytest.approx(float(expected.detach()), rel=1e-5)
+    assert metrics["loss"] == pytest.approx(metrics["bc_loss"] + 0.5 * metrics["memory_label_loss"], rel=1e-5)
+    loss.backward()
+    assert policy.memory_label_head.weight.grad.abs().sum() > 0
+    off = make_policy("prism", **TINY)
+    assert off.memory_label_head is None and "memory_label_loss" not in off(batch)[1]
+
+
+def test_its_gradient_teaches_the_memory_to_carry_a_class_seen_once():
+    """The class shows in the state at step 0 only; after training, the readout at the last step
+    (5 steps later) names it: the loss reaches the backbone's memory, not just the head."""
+    torch.manual_seed(0)
+    policy = make_policy("prism", **TINY, memory_label_weight=1.0, memory_classes=3)
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(1)
+
+    def batch(n=48):
+        b = random_batch(policy.config, batch_size=n, steps=6, seed=int(torch.randint(0, 10**6, (1,), generator=g)))
+        label = torch.randint(0, 3, (n,), generator=g)
+        b["observation.state"] = 0.1 * b["observation.state"]
+        b["observation.state"][:, 0, 0] = label.float() - 1.0  # the cue, at the first step only
+        b["memory_class"] = label
+        return b, label
+
+    def last_step_accuracy():
+        b, label = batch(300)
+        with torch.no_grad():
+            feats, _ = policy._encode_batch(b)
+            return float((policy.memory_label_head(feats[:, -1]).argmax(-1) == label).float().mean())
+
+    before = last_step_accuracy()
+    for _ in range(150):
+        b, _ = batch()
+        loss, _ = policy(b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.eval()
+    after = last_step_accuracy()
+    assert before < 0.5 and after > 0.9, (before, after)
+
+
+def test_a_saved_policy_keeps_the_head_and_still_acts(tmp_path):
+    torch.manual_seed(0)
+    policy = make_policy("prism", **TINY, memory_label_weight=1.0, memory_classes=4)
+    policy.save_pretrained(tmp_path / "p")
+    loaded = load_policy(tmp_path / "p")
+    assert torch.equal(loaded.memory_label_head.weight, policy.memory_label_head.weight)
+    loaded.reset(1)
+    chunk = loaded.select_action({"observation.state": torch.zeros(1, 3)})  # no label needed to act
+    assert chunk.shape == (1, 2, 2) and torch.isfinite(chunk).all()
+
+
+def test_misuse_is_refused_before_any_work():
+    with pytest.raises(ConfigError, match="data.memory_labels=true"):
+        RunConfig.from_dict({"model": {"policy": "prism", "memory_label_weight": 1.0}, "data": {"path": "x.hdf5"}})
+    with pytest.raises(ConfigError, match="memory_classes >= 2"):
+        make_policy("prism", **TINY, memory_label_weight=1.0)
+    with pytest.raises(ConfigError, match="memory_label_weight must be a finite number >= 0"):
+        make_policy("prism", **TINY, memory_label_weight=-1.0, memory_classes=3)
+    policy = make_policy("prism", **TINY, memory_label_weight=1.0, memory_classes=3)
+    batch = random_batch(policy.config, batch_size=2, steps=4)
+    with pytest.raises(BatchError, match="'memory_class'.*data.memory_labels=true"):
+        policy(batch)
+    with pytest.raises(BatchError, match=r"outside -1\.\.2"):
+        policy({**batch, "memory_class": torch.tensor([0, 3])})
+    with pytest.raises(BatchError, match=r"expected \(2,\) integers"):
+        policy({**batch, "memory_class": torch.tensor([0.0, 1.0])})
