@@ -95,8 +95,16 @@ Steps = np.ndarray  # control steps of a demo's policy calls
 Features = np.ndarray  # (calls, d_model): the representation the action head reads at each call
 
 
-def head_inputs(checkpoint: Path, dataset: Path, demos: list[str]) -> tuple[dict[str, tuple[Steps, Features]], dict]:
-    """Per demo: (control steps of its memory steps 0, s, 2s, ..., the representation the head reads there)."""
+READS = ("representation", "actions")
+
+
+def head_inputs(checkpoint: Path, dataset: Path, demos: list[str],
+                read: str = "representation") -> tuple[dict[str, tuple[Steps, Features]], dict]:
+    """Per demo: (control steps of its memory steps 0, s, 2s, ..., what is probed there): the
+    representation the head reads, or (``read="actions"``) the s actions the head predicts for
+    execution (normalised, flattened): does the plan follow the memory, not only the features?"""
+    if read not in READS:
+        raise ValueError(f"read must be one of {READS}, got {read!r}")
     from prism.evaluate import Checkpoint
 
     ck = Checkpoint.load(checkpoint)
@@ -117,6 +125,8 @@ def head_inputs(checkpoint: Path, dataset: Path, demos: list[str]) -> tuple[dict
         batch = {k: (v[None] if isinstance(v, torch.Tensor) else v) for k, v in item.items()}
         with torch.no_grad():
             feats, step_pad = policy._encode_batch(batch)
+            if read == "actions":  # the first s actions of each step's chunk: what closed loop executes
+                feats = policy.head(feats)[0][:, :, :s].flatten(2)
         real = ~step_pad[0]
         out[d] = (ds.memory_steps_of(t)[real.numpy()], feats[0][real].float().numpy())
     ds.close()
@@ -124,7 +134,7 @@ def head_inputs(checkpoint: Path, dataset: Path, demos: list[str]) -> tuple[dict
     if missing:
         raise RuntimeError(f"{checkpoint}: no phase-0 window for {missing[:3]}...")
     info = {"checkpoint": str(checkpoint), "policy": policy.name, "memory_steps": policy.config.memory_steps,
-            "memory_stride": s}
+            "memory_stride": s, "read": read}
     return out, info
 
 
@@ -149,8 +159,8 @@ def _score(samples: list[tuple[np.ndarray, int, int]]) -> dict:
 
 
 def probe_checkpoint(checkpoint: Path, dataset: Path, demos: list[str], labels: dict, every: int = 1,
-                     carry_bin: int = CARRY_BIN) -> dict:
-    reps, info = head_inputs(checkpoint, dataset, demos)
+                     carry_bin: int = CARRY_BIN, read: str = "representation") -> dict:
+    reps, info = head_inputs(checkpoint, dataset, demos, read)
     by_phase = {p: [] for p in range(len(PHASES))}
     by_since: dict[int, list] = {}
     for gi, d in enumerate(demos):
@@ -203,6 +213,9 @@ def main() -> None:
     p.add_argument("--max-demos", type=int, default=None)
     p.add_argument("--every", type=int, default=1, help="probe every Nth labelled memory step of a phase")
     p.add_argument("--carry-bin", type=int, default=CARRY_BIN, help="control steps per point of the carry curve")
+    p.add_argument("--read", choices=READS, default="representation",
+                   help="probe the representation the action head reads (default) or the actions it predicts "
+                        "for execution (the first stride-many of each chunk)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", type=Path, default=Path("benchmarks/results/policy_memory_probe.json"),
                    help="results; the plot is written next to it (.png)")
@@ -217,7 +230,7 @@ def main() -> None:
           f"(chance {1 / k:.2f})", flush=True)
     results = []
     for i, ck in enumerate(args.checkpoints):
-        r = probe_checkpoint(ck, args.dataset, demos, labels, args.every, args.carry_bin)
+        r = probe_checkpoint(ck, args.dataset, demos, labels, args.every, args.carry_bin, args.read)
         r["label"] = args.labels[i] if args.labels else f"{r['policy']} n={r['memory_steps']}"
         results.append(r)
         cells = "  ".join(f"{ph} {row.get('accuracy', float('nan')):.2f} "
@@ -228,9 +241,11 @@ def main() -> None:
     write_json(args.json, {"probe": "policy_memory", "dataset": str(args.dataset), "task": meta["task"],
                            "variant": meta["variant"], "first_demo": args.first_demo, "demos": len(demos),
                            "num_choices": k, "chance": 1.0 / k, "every": args.every, "carry_bin": args.carry_bin,
+                           "read": args.read,
                            "results": results})
     png = args.json.with_suffix(".png")
-    plot(results, 1.0 / k, png, f"{meta['task']}-{meta['variant']}: demonstrations {demos[0]} to {demos[-1]}")
+    what = "" if args.read == "representation" else " (read off the predicted actions)"
+    plot(results, 1.0 / k, png, f"{meta['task']}-{meta['variant']}: demonstrations {demos[0]} to {demos[-1]}{what}")
     print(f"wrote {args.json} and {png}")
 
 

@@ -74,6 +74,13 @@ def test_head_inputs_are_what_closed_loop_streaming_computes(demos, monkeypatch)
         from_probe = policy.normalizer.unaction(policy.head(torch.from_numpy(reps["demo_1"][1])[None])[0])[0]
     assert len(streamed) > n  # the check reaches past the memory budget
     torch.testing.assert_close(from_probe, streamed, rtol=1e-4, atol=1e-5)
+    # read="actions": the first stride-many actions the head predicts there (normalised), as executed
+    acts, info = probe.head_inputs("run", path, keys, read="actions")
+    assert info["read"] == "actions" and acts["demo_1"][1].shape == (len(reps["demo_1"][0]), stride * policy.config.action_dim)
+    executed = policy.normalizer.action(streamed[:, :stride]).flatten(1)
+    torch.testing.assert_close(torch.from_numpy(acts["demo_1"][1]), executed, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="read must be one of"):
+        probe.head_inputs("run", path, keys, read="gates")
 
 
 def _synthetic(n_demos: int = 30, seed: int = 0):
@@ -97,7 +104,7 @@ def _synthetic(n_demos: int = 30, seed: int = 0):
 
 def test_probe_reads_the_class_where_it_is_held_and_not_after(monkeypatch):
     keys, labels, reps = _synthetic()
-    monkeypatch.setattr(probe, "head_inputs", lambda ck, ds, demos: (reps, {"policy": "fake", "memory_steps": 1,
+    monkeypatch.setattr(probe, "head_inputs", lambda ck, ds, demos, read: (reps, {"policy": "fake", "memory_steps": 1,
                                                                                 "memory_stride": 4}))
     r = probe.probe_checkpoint("run", "data", keys, labels, carry_bin=32)
     ph = r["phases"]
