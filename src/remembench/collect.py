@@ -698,8 +698,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"remembench collect: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"remembench collect: interrupted; finished episodes are kept, rerun the same command "
-              f"to resume", file=sys.stderr)
+        print("remembench collect: interrupted; finished episodes are kept, rerun the same command "
+              "to resume", file=sys.stderr)
         return 130
     if not args.quiet:
         print(f"{args.episodes} demos of {args.task}-{args.variant} in {out} "

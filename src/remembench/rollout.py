@@ -6,8 +6,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-import numpy as np
-
 
 @dataclass
 class EpisodeResult:

@@ -28,7 +28,6 @@ from typing import Callable
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .vit import TransformerBlock, ViTConfig, ViTEncoder, patchify, sincos_positions

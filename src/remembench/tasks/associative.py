@@ -6,7 +6,7 @@ import numpy as np
 
 from remembench.kitchen.fixtures import Counter, Saucer, Sink
 from remembench.kitchen.objects import FRUIT, kind
-from remembench.tasks.base import CONTROL_FREQ, EpisodeSpec, KitchenTaskEnv
+from remembench.tasks.base import EpisodeSpec, KitchenTaskEnv
 from remembench.tasks.layout import COUNTER_X, COUNTER_Y, TOP_Z
 
 SAUCER_COLORS = {"white": (0.95, 0.95, 0.93, 1), "blue": (0.35, 0.50, 0.80, 1), "green": (0.45, 0.70, 0.50, 1),

@@ -3,9 +3,7 @@ robot must go back to the right one."""
 
 from __future__ import annotations
 
-import numpy as np
-
-from remembench.kitchen.fixtures import Counter, DrawerUnit, Saucer, Sink
+from remembench.kitchen.fixtures import Counter, DrawerUnit, Sink
 from remembench.kitchen.objects import BOTTLES, FRUIT, kind
 from remembench.tasks.base import CONTROL_FREQ, EpisodeSpec, KitchenTaskEnv
 from remembench.tasks.layout import COUNTER_X, COUNTER_Y, TOP_Z
