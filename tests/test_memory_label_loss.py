@@ -139,3 +139,26 @@ def test_misuse_is_refused_before_any_work():
         policy({**batch, "memory_class": torch.tensor([0, 3])})
     with pytest.raises(BatchError, match=r"expected \(2,\) integers"):
         policy({**batch, "memory_class": torch.tensor([0.0, 1.0])})
+
+
+def test_prism_train_reads_the_labels_and_logs_the_loss(tmp_path):
+    from prism.train import train
+
+    path = _label(write_demo_file(tmp_path / "d.hdf5", lengths=(9, 8, 7, 6)),
+                  {"demo_0": 0, "demo_1": 2, "demo_2": 1, "demo_3": 0})
+    cfg = RunConfig.from_dict({
+        "name": "labels", "output_dir": str(tmp_path / "runs"),
+        "model": {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32,
+                  "memory_steps": 4, "memory_label_weight": 0.5},
+        "data": {"path": str(path), "encoder_id": "patch4", "memory_stride": 2, "chunk_size": 3, "text_dim": 32,
+                 "memory_labels": True, "val_demos": 1},
+        "train": {"max_steps": 4, "batch_size": 4, "warmup_steps": 1, "checkpoint_every": 2, "log_every": 2,
+                  "progress": False, "tensorboard": False, "device": "cpu"}})
+    policy_dir = train(cfg)
+    config = json.loads((policy_dir / "config.json").read_text())["config"]
+    assert config["memory_classes"] == 3 and config["memory_label_weight"] == 0.5
+    rows = [json.loads(line) for line in (cfg.run_dir / "metrics.jsonl").read_text().splitlines()]
+    logged = [r for r in rows if "memory_label_loss" in r]
+    assert logged and all(r["memory_label_loss"] > 0 for r in logged)
+    assert any("val_memory_label_loss" in r for r in rows)  # the held-out demo is scored on it too
+    assert load_policy(policy_dir).memory_label_head.out_features == 3
