@@ -33,6 +33,7 @@ def trace(policy_dir: str, task: str, seed: int, variant: str = "lite", every: i
     import remembench
     from prism.evaluate import Checkpoint
     from prism.evaluation.agents import PolicyAgent
+    from prism.evaluation.runner import plain_value
 
     ckpt = Checkpoint.load(policy_dir)
     ckpt.check_task(task)
@@ -70,16 +71,12 @@ def trace(policy_dir: str, task: str, seed: int, variant: str = "lite", every: i
     if hook is not None:
         hook.remove()
     out = {"task": task, "variant": variant, "seed": seed, "policy": policy_dir,
-           "memory_value": _plain(info["memory_value"]), "memory_class": _plain(info.get("memory_class")),
+           "memory_value": plain_value(info["memory_value"]), "memory_class": plain_value(info.get("memory_class")),
            "success": bool(info["success"]), "steps": t,
            "milestones": {k: bool(v) for k, v in (info.get("milestones") or {}).items()}, "trace": rows}
     if readout_head is not None:
         out["calls"] = calls
     return out
-
-
-def _plain(value):
-    return np.asarray(value).tolist() if isinstance(value, (np.ndarray, np.generic)) else value
 
 
 def readout_summary(trials: list[dict]) -> dict:

@@ -118,7 +118,7 @@ def milestone_counts(trials: list[TrialResult]) -> dict[str, int]:
     return counts
 
 
-def _plain(v):
+def plain_value(v):
     """A JSON-friendly copy of a memory value (numpy scalars and arrays become Python values)."""
     if isinstance(v, np.generic):
         return v.item()
@@ -278,7 +278,7 @@ def _run_wave(agent, pool: _Pool, wave: list[tuple[int, int]], cfg: RolloutConfi
                 if term or trunc or success[i] or (horizon is not None and steps[i] >= horizon):
                     active[i] = False
     trials = [(TrialResult(seed, success[i] and errors[i] is None, steps[i], error=errors[i],
-                           memory_value=_plain((infos[i] or {}).get("memory_value")),
+                           memory_value=plain_value((infos[i] or {}).get("memory_value")),
                            reached_decision=decided[i],
                            milestones=dict((infos[i] or {}).get("milestones") or {})), frames[i])
               for i, (seed, _) in enumerate(wave)]
