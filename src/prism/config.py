@@ -87,6 +87,14 @@ class PolicyConfig:
                          from "behaviour cloning does not teach it to": the label is
                          privileged, so a policy trained with it is a diagnostic, not a result
       memory_classes     number of memory classes (from the data: ``data.memory_labels=true``)
+    Hindsight auxiliary (off by default; needs nothing the demonstrations do not hold)
+      final_state_weight weight of an auxiliary loss that asks a linear head to predict, at every
+                         step, the episode's last proprio state (``final_state``, normalised like
+                         the state; ``data.final_states=true``) off the action head's input. Where
+                         the episode ends is what a memory task's cue decides (which drawer, which
+                         spot), so the loss asks the memory for it from the first step, with no
+                         label beyond the demonstration's own last observation; nothing extra is
+                         needed to act. A policy trained with it is an entry of its own
     """
 
     state_dim: int = 16
@@ -117,6 +125,7 @@ class PolicyConfig:
     head_hidden: int = 512
     memory_label_weight: float = 0.0
     memory_classes: int = 0
+    final_state_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if isinstance(self.cameras, str):
@@ -152,6 +161,8 @@ class PolicyConfig:
                and self.memory_classes >= 0, f"memory_classes must be an integer >= 0, got {self.memory_classes!r}")
         _check(math.isfinite(self.memory_label_weight) and self.memory_label_weight >= 0,
                f"memory_label_weight must be a finite number >= 0, got {self.memory_label_weight}")
+        _check(math.isfinite(self.final_state_weight) and self.final_state_weight >= 0,
+               f"final_state_weight must be a finite number >= 0, got {self.final_state_weight}")
 
     # Derived sizes -------------------------------------------------------------------------
     @property

@@ -149,6 +149,9 @@ class DataConfig:
     # give each window its episode's memory class (ReMemBench ep_meta['memory_class']) for the
     # privileged diagnostic loss model.memory_label_weight; off for every benchmark entry
     memory_labels: bool = False
+    # give each window its episode's last proprio state for the hindsight loss model.final_state_weight
+    # (read from the demonstration itself: any dataset with state keys has it)
+    final_states: bool = False
 
     def __post_init__(self) -> None:
         _check(isinstance(self.path, str), f"data.path must be a string, got {self.path!r}")
@@ -185,7 +188,8 @@ class DataConfig:
                     **({"text_encoder": self.text_encoder} if self.text_encoder is not None else {}),
                     **({"cache_dir": self.cache_dir} if self.cache_dir is not None else {}),
                     **({"rebuild_cache": True} if self.rebuild_cache else {}),
-                    **({"memory_labels": True} if self.memory_labels else {}))
+                    **({"memory_labels": True} if self.memory_labels else {}),
+                    **({"final_states": True} if self.final_states else {}))
 
 
 @dataclass
@@ -300,6 +304,10 @@ class RunConfig:
         _check(not weight or self.data.memory_labels,
                f"model.memory_label_weight={weight} trains on each episode's memory class: set "
                "data.memory_labels=true too (ReMemBench data records it)")
+        weight = self.model.overrides.get("final_state_weight", 0.0)
+        _check(not weight or self.data.final_states,
+               f"model.final_state_weight={weight} trains on each episode's last proprio state: set "
+               "data.final_states=true too")
 
     @property
     def run_dir(self) -> Path:

@@ -115,7 +115,8 @@ class HistoryDataset(Dataset):
     file's order, statistics included (a training/validation split). ``window(i)`` says where
     window i ends. ``memory_labels`` adds ``memory_class`` (the episode's ReMemBench memory class,
     ``ep_meta['memory_class']``) to every item, for PolicyConfig.memory_label_weight: a privileged
-    diagnostic label, never an observation.
+    diagnostic label, never an observation. ``final_states`` adds ``final_state`` (the episode's last
+    proprio state, as ``observation.state`` holds it) for PolicyConfig.final_state_weight.
     """
 
     def __init__(self, path: str | Path, *, encoder_id: str | None = None, memory_steps: int,
@@ -123,7 +124,7 @@ class HistoryDataset(Dataset):
                  cameras: list[str] | None = None, text_dim: int = 384, in_memory: bool = False,
                  window_stride: int = 1, windows: str = "every-step", cache_dir: str | Path | None = None,
                  rebuild_cache: bool = False, text_encoder: str | None = None, demos: list[str] | None = None,
-                 memory_labels: bool = False):
+                 memory_labels: bool = False, final_states: bool = False):
         self.path = Path(path)
         self.encoder_id = encoder_id
         self.memory_steps = _positive_int("memory_steps", memory_steps)
@@ -164,6 +165,10 @@ class HistoryDataset(Dataset):
             self._load_lowdim(f)
             instructions = [f.instruction(d) for d in self.demo_keys]
             self._memory_class = self._read_memory_classes(f) if memory_labels else None
+            if final_states and not self.state_dim:
+                raise ValueError(f"{self.path}: final_states needs proprio state keys (the episode's last state is "
+                                 "the target), but state_keys selects none")
+            self.final_states = bool(final_states)
             dataset_hash = f.content_hash() if encoder_id is not None else None
             self._image_shape = None
             if encoder_id is None and self.cameras:
@@ -354,6 +359,8 @@ class HistoryDataset(Dataset):
         }
         if self._memory_class is not None:
             item["memory_class"] = torch.tensor(int(self._memory_class[d]))
+        if self.final_states:
+            item["final_state"] = torch.from_numpy(self._state[off + n - 1].copy())
         if self._coords is not None:  # padding steps: zeros, every object marked missing
             coords = np.zeros((T, self.num_objects, 2), np.float32)
             coords[pads:] = self._coords[off + real]

@@ -182,6 +182,9 @@ class Policy(nn.Module):
                               "from ReMemBench data")
         self.memory_label_head = (nn.Linear(config.d_model, config.memory_classes)
                                   if config.memory_label_weight > 0 else None)
+        # hindsight auxiliary (PolicyConfig.final_state_weight): predicts where the episode ends
+        self.final_state_head = (nn.Linear(config.d_model, config.state_dim)
+                                 if config.final_state_weight > 0 else None)
         self._memory: Any = None
         self._t = 0
         self._batch_size = 0
@@ -326,6 +329,10 @@ class Policy(nn.Module):
             label_loss, accuracy = self.memory_label_loss(feats, batch, ~step_pad)
             loss = loss + cfg.memory_label_weight * label_loss
             metrics.update(memory_label_loss=float(label_loss.detach()), memory_label_accuracy=accuracy)
+        if self.final_state_head is not None:
+            final_loss = self.final_state_loss(feats, batch, ~step_pad)
+            loss = loss + cfg.final_state_weight * final_loss
+            metrics["final_state_loss"] = float(final_loss.detach())
         with torch.no_grad():
             err = (self.normalizer.unaction(pred) - target).abs().mean(-1)
             metrics["action_l1"] = float((err * valid).sum() / valid.sum().clamp_min(1))
@@ -354,6 +361,21 @@ class Policy(nn.Module):
         target = labels[:, None].expand(b, t)[keep]
         accuracy = float((logits.detach().argmax(-1) == target).float().mean())
         return nn.functional.cross_entropy(logits, target), accuracy
+
+    def final_state_loss(self, features: Tensor, batch: Mapping[str, Any], valid_steps: Tensor) -> Tensor:
+        """Mean squared error, in normalised state units, between the episode's last proprio state
+        and its prediction from every valid step's features."""
+        if "final_state" not in batch:
+            raise BatchError("final_state_weight > 0 needs the key 'final_state' (B, state_dim): each episode's "
+                             "last proprio state; train with data.final_states=true")
+        b = valid_steps.shape[0]
+        target = _get(batch, "final_state", (b, self.config.state_dim))
+        target = self.normalizer.state(target.to(features.device, features.dtype))
+        pred = self.final_state_head(features[valid_steps])
+        if pred.shape[0] == 0:
+            return features.sum() * 0.0
+        rows = target[:, None].expand(b, valid_steps.shape[1], -1)[valid_steps]
+        return ((pred - rows) ** 2).mean()
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: Mapping[str, Any]) -> Tensor:
