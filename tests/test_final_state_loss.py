@@ -15,7 +15,7 @@ from torch.utils.data import DataLoader
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _features_helpers import write_demo_file  # noqa: E402
-from _policy_helpers import random_batch  # noqa: E402
+from _policy_helpers import assert_reloads_with_head, fit, random_batch, tiny_training_run  # noqa: E402
 
 from prism.config import ConfigError  # noqa: E402
 from prism.data.sampler import HistoryDataset  # noqa: E402
@@ -84,7 +84,6 @@ def test_its_gradient_teaches_the_memory_to_carry_where_the_episode_ends():
     backbone's memory, not just the head."""
     torch.manual_seed(0)
     policy = make_policy("prism", **TINY, final_state_weight=1.0)
-    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(1)
     spots = torch.tensor([[-1.0, 0.0, 1.0], [0.0, 1.0, -1.0], [1.0, -1.0, 0.0]])
 
@@ -105,13 +104,7 @@ def test_its_gradient_teaches_the_memory_to_carry_where_the_episode_ends():
         return float((nearest == spot).float().mean())
 
     before = last_step_accuracy()
-    for _ in range(150):
-        b, _ = batch()
-        loss, _ = policy(b)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    policy.eval()
+    fit(policy, lambda: batch()[0])
     after = last_step_accuracy()
     assert before < 0.6 and after > 0.9, (before, after)
 
@@ -119,12 +112,7 @@ def test_its_gradient_teaches_the_memory_to_carry_where_the_episode_ends():
 def test_a_saved_policy_keeps_the_head_and_acts_without_the_target(tmp_path):
     torch.manual_seed(0)
     policy = make_policy("prism", **TINY, final_state_weight=1.0)
-    policy.save_pretrained(tmp_path / "p")
-    loaded = load_policy(tmp_path / "p")
-    assert torch.equal(loaded.final_state_head.weight, policy.final_state_head.weight)
-    loaded.reset(1)
-    chunk = loaded.select_action({"observation.state": torch.zeros(1, 3)})
-    assert chunk.shape == (1, 2, 2) and torch.isfinite(chunk).all()
+    assert_reloads_with_head(policy, "final_state_head", tmp_path / "p")
 
 
 def test_misuse_is_refused_before_any_work():
@@ -143,21 +131,11 @@ def test_misuse_is_refused_before_any_work():
 
 
 def test_prism_train_reads_the_final_states_and_logs_the_loss(tmp_path):
-    from prism.train import train
-
     path = write_demo_file(tmp_path / "d.hdf5", lengths=(9, 8, 7, 6))
-    cfg = RunConfig.from_dict({
-        "name": "final", "output_dir": str(tmp_path / "runs"),
-        "model": {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32,
-                  "memory_steps": 4, "final_state_weight": 0.5},
-        "data": {"path": str(path), "encoder_id": "patch4", "memory_stride": 2, "chunk_size": 3, "text_dim": 32,
-                 "final_states": True, "val_demos": 1},
-        "train": {"max_steps": 4, "batch_size": 4, "warmup_steps": 1, "checkpoint_every": 2, "log_every": 2,
-                  "progress": False, "tensorboard": False, "device": "cpu"}})
-    policy_dir = train(cfg)
+    policy_dir, rows = tiny_training_run(tmp_path / "runs", path, model={"final_state_weight": 0.5},
+                                         data={"final_states": True})
     config = json.loads((policy_dir / "config.json").read_text())["config"]
     assert config["final_state_weight"] == 0.5
-    rows = [json.loads(line) for line in (cfg.run_dir / "metrics.jsonl").read_text().splitlines()]
     logged = [r for r in rows if "final_state_loss" in r]
     assert logged and all(r["final_state_loss"] > 0 for r in logged)
     assert any("val_final_state_loss" in r for r in rows)  # the held-out demo is scored on it too
