@@ -300,14 +300,14 @@ class RunConfig:
                f"name must be a folder name without '/', got {self.name!r}")
         _check(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0,
                f"seed must be an integer >= 0, got {self.seed!r}")
-        weight = self.model.overrides.get("memory_label_weight", 0.0)
-        _check(not weight or self.data.memory_labels,
-               f"model.memory_label_weight={weight} trains on each episode's memory class: set "
-               "data.memory_labels=true too (ReMemBench data records it)")
-        weight = self.model.overrides.get("final_state_weight", 0.0)
-        _check(not weight or self.data.final_states,
-               f"model.final_state_weight={weight} trains on each episode's last proprio state: set "
-               "data.final_states=true too")
+        # each auxiliary loss needs its per-episode target from the dataset
+        for weight_field, data_flag, target, hint in (
+                ("memory_label_weight", "memory_labels", "memory class", " (ReMemBench data records it)"),
+                ("final_state_weight", "final_states", "last proprio state", "")):
+            weight = self.model.overrides.get(weight_field, 0.0)
+            _check(not weight or getattr(self.data, data_flag),
+                   f"model.{weight_field}={weight} trains on each episode's {target}: set "
+                   f"data.{data_flag}=true too{hint}")
 
     @property
     def run_dir(self) -> Path:
