@@ -17,7 +17,8 @@ A memory checkpoint that fails its rollouts with decision-step accuracy near cha
 carry (or bind) the cue; one near 1 carries it and fails downstream, in the head or the
 manipulation. A no-memory checkpoint (n = 1) is the control: its decision-step accuracy must sit
 at chance, as the memory certificate promises for the observations. Labels come from replaying
-each demonstration (``probe_cue_legibility.replay_labels``; no rendering); the classifier is the
+each demonstration (``probe_cue_legibility.replay_labels``; no rendering; kept in a cache file beside
+the demonstrations for the next run); the classifier is the
 cue probe's grouped k-fold ridge (held-out demos score, inner folds pick the ridge), balanced
 accuracy against chance 1/K.
 
@@ -31,6 +32,7 @@ a larger collection with the same seed starts with the training demos).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib.util
 import json
 import math
@@ -61,33 +63,89 @@ def demo_keys(dataset: Path, first_demo: int, max_demos: int | None) -> list[str
     return keys
 
 
-def phase_labels(dataset: Path, demos: list[str]) -> tuple[dict[str, dict[str, np.ndarray]], int, dict]:
-    """Per demo, per control step: the phase (``PHASES`` index, -1 = none), the control steps since
-    the cue's last sight (carry steps; -1 elsewhere) and the memory class."""
+LABEL_FIELDS = ("cue_window", "decision_step", "memory_class")
+
+
+def label_cache_key(dataset: Path) -> str:
+    """What the replayed labels depend on: the demonstration file (size and modification time) and
+    ReMemBench's code (the tasks and experts that replay it). Any change starts a fresh cache."""
     import remembench
 
+    digest = hashlib.sha256()
+    st = dataset.stat()
+    digest.update(f"{st.st_size}:{st.st_mtime_ns}".encode())
+    for py in sorted(Path(remembench.__file__).parent.rglob("*.py")):
+        digest.update(py.read_bytes())
+    return digest.hexdigest()
+
+
+def replayed_labels(dataset: Path, demos: list[str], cache: Path | None) -> tuple[dict, int]:
+    """``probe_cue_legibility.replay_labels`` of each demo and the task's number of memory classes,
+    read from ``cache`` (an .npz) where an earlier run replayed them for the same file and code; the
+    demos replayed now are added to it. Replaying takes minutes for 80 demos, reading it a second."""
+    key = label_cache_key(dataset) if cache is not None else None
+    stored: dict[str, dict[str, np.ndarray]] = {}
+    k = None
+    if cache is not None and cache.exists():
+        try:
+            with np.load(cache, allow_pickle=False) as z:
+                if str(z["key"]) == key:
+                    k = int(z["num_choices"])
+                    for name in z.files:
+                        demo, _, field = name.partition("/")
+                        if field in LABEL_FIELDS:
+                            stored.setdefault(demo, {})[field] = z[name]
+        except (OSError, ValueError, KeyError) as e:  # unreadable or from an older layout: replay again
+            print(f"label cache {cache} not used ({e}); replaying", flush=True)
+            stored, k = {}, None
+    missing = [d for d in demos if set(stored.get(d, {})) != set(LABEL_FIELDS)]
+    if missing:
+        import remembench
+
+        with h5py.File(dataset, "r") as f:
+            meta0 = json.loads(f["data"][missing[0]].attrs["ep_meta"])
+            env = remembench.make(meta0["task"], meta0["variant"], render=False,
+                                  horizon=max(f["data"][d]["actions"].shape[0] for d in missing) + 1)
+            k = env.unwrapped.sim_env.num_choices
+            for d in missing:
+                stored[d] = cue.replay_labels(env, f["data"][d])
+            env.close()
+        if cache is not None:
+            arrays = {f"{d}/{field}": lab[field] for d, lab in stored.items() for field in LABEL_FIELDS}
+            tmp = cache.with_name(cache.name + ".tmp.npz")  # written whole, then renamed: never half a cache
+            np.savez(tmp, key=np.array(key), num_choices=np.array(k), **arrays)
+            tmp.replace(cache)
+    return {d: stored[d] for d in demos}, k
+
+
+def default_label_cache(dataset: Path) -> Path:
+    return dataset.with_name(dataset.name + ".probe_labels.npz")
+
+
+def phase_labels(dataset: Path, demos: list[str], cache: Path | None = None
+                 ) -> tuple[dict[str, dict[str, np.ndarray]], int, dict]:
+    """Per demo, per control step: the phase (``PHASES`` index, -1 = none), the control steps since
+    the cue's last sight (carry steps; -1 elsewhere) and the memory class. ``cache``: see
+    ``replayed_labels`` (None: replay every demo)."""
     out = {}
     with h5py.File(dataset, "r") as f:
         meta0 = json.loads(f["data"][demos[0]].attrs["ep_meta"])
-        env = remembench.make(meta0["task"], meta0["variant"], render=False,
-                              horizon=max(f["data"][d]["actions"].shape[0] for d in demos) + 1)
-        k = env.unwrapped.sim_env.num_choices
-        for d in demos:
-            lab = cue.replay_labels(env, f["data"][d])
-            phase = np.full(len(lab["memory_class"]), -1)
-            since = np.full(len(phase), -1)  # carry steps: control steps since the cue's last sight
-            decision = np.flatnonzero(lab["decision_step"])
-            seen = np.flatnonzero(lab["cue_window"])
-            # the cue before the decision only: after it, the task may show the answer again (an opened drawer)
-            phase[seen[seen < decision[0]] if len(decision) else seen] = 0
-            if len(decision) and len(seen) and seen[0] < decision[0]:
-                last_sight = seen[seen < decision[0]].max()
-                phase[last_sight + 1:decision[0]] = 1
-                since[last_sight + 1:decision[0]] = np.arange(1, decision[0] - last_sight)
-            phase[decision] = 2
-            phase[lab["memory_class"] < 0] = -1
-            out[d] = {"phase": phase, "since": since, "memory_class": lab["memory_class"]}
-        env.close()
+    replayed, k = replayed_labels(dataset, demos, cache)
+    for d in demos:
+        lab = replayed[d]
+        phase = np.full(len(lab["memory_class"]), -1)
+        since = np.full(len(phase), -1)  # carry steps: control steps since the cue's last sight
+        decision = np.flatnonzero(lab["decision_step"])
+        seen = np.flatnonzero(lab["cue_window"])
+        # the cue before the decision only: after it, the task may show the answer again (an opened drawer)
+        phase[seen[seen < decision[0]] if len(decision) else seen] = 0
+        if len(decision) and len(seen) and seen[0] < decision[0]:
+            last_sight = seen[seen < decision[0]].max()
+            phase[last_sight + 1:decision[0]] = 1
+            since[last_sight + 1:decision[0]] = np.arange(1, decision[0] - last_sight)
+        phase[decision] = 2
+        phase[lab["memory_class"] < 0] = -1
+        out[d] = {"phase": phase, "since": since, "memory_class": lab["memory_class"]}
     return out, k, meta0
 
 
@@ -216,6 +274,10 @@ def main() -> None:
     p.add_argument("--read", choices=READS, default="representation",
                    help="probe the representation the action head reads (default) or the actions it predicts "
                         "for execution (the first stride-many of each chunk)")
+    p.add_argument("--label-cache", type=Path, default=None,
+                   help="where the replayed labels are kept between runs (default: DATASET.probe_labels.npz "
+                        "beside the demonstrations; rebuilt when the file or ReMemBench's code changes)")
+    p.add_argument("--no-label-cache", action="store_true", help="replay every demo and keep nothing")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", type=Path, default=Path("benchmarks/results/policy_memory_probe.json"),
                    help="results; the plot is written next to it (.png)")
@@ -225,7 +287,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     demos = demo_keys(args.dataset, args.first_demo, args.max_demos)
     t0 = time.perf_counter()
-    labels, k, meta = phase_labels(args.dataset, demos)
+    cache = None if args.no_label_cache else (args.label_cache or default_label_cache(args.dataset))
+    labels, k, meta = phase_labels(args.dataset, demos, cache)
     print(f"{meta['task']}: {len(demos)} held-out demos labelled in {time.perf_counter() - t0:.0f} s "
           f"(chance {1 / k:.2f})", flush=True)
     results = []

@@ -127,3 +127,47 @@ def test_too_few_held_out_demos_are_refused(demos):
     path, _ = demos
     with pytest.raises(SystemExit, match="at least 10 held-out demos"):
         probe.demo_keys(path, 0, None)
+
+
+def test_replayed_labels_are_cached_and_read_back_without_replaying(demos, tmp_path, monkeypatch):
+    path, keys = demos
+    cache = tmp_path / "labels.npz"
+    first, k, _ = probe.phase_labels(path, keys[:1], cache)
+    assert cache.exists()
+    replayed = []
+    real = probe.cue.replay_labels
+    monkeypatch.setattr(probe.cue, "replay_labels", lambda env, demo: replayed.append(demo.name) or real(env, demo))
+    # demo_0 comes from the cache, demo_1 is replayed and added
+    labels, k2, meta = probe.phase_labels(path, keys, cache)
+    assert replayed == ["/data/demo_1"] and k2 == k == 3 and meta["task"] == TASK
+    for field in ("phase", "since", "memory_class"):
+        assert np.array_equal(labels["demo_0"][field], first["demo_0"][field])
+    again, _, _ = probe.phase_labels(path, keys, cache)
+    assert replayed == ["/data/demo_1"]  # nothing replayed the third time
+    for d in keys:
+        for field in ("phase", "since", "memory_class"):
+            assert np.array_equal(again[d][field], labels[d][field])
+
+
+def test_a_label_cache_for_another_file_or_code_is_not_used(demos, tmp_path, monkeypatch):
+    path, keys = demos
+    cache = tmp_path / "labels.npz"
+    probe.phase_labels(path, keys[:1], cache)
+    replayed = []
+    real = probe.cue.replay_labels
+    monkeypatch.setattr(probe.cue, "replay_labels", lambda env, demo: replayed.append(demo.name) or real(env, demo))
+    monkeypatch.setattr(probe, "label_cache_key", lambda dataset: "another file or another ReMemBench")
+    probe.phase_labels(path, keys[:1], cache)
+    assert replayed == ["/data/demo_0"]
+    cache.write_bytes(b"not an npz")  # a corrupt cache is replayed over, not trusted
+    probe.phase_labels(path, keys[:1], cache)
+    assert replayed == ["/data/demo_0"] * 2
+
+
+def test_the_label_cache_key_follows_the_file(tmp_path):
+    data = tmp_path / "demos.hdf5"
+    data.write_bytes(b"x" * 10)
+    before = probe.label_cache_key(data)
+    assert probe.label_cache_key(data) == before
+    data.write_bytes(b"x" * 11)
+    assert probe.label_cache_key(data) != before
