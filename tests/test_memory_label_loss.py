@@ -53,6 +53,34 @@ def test_every_window_carries_its_episodes_memory_class(tmp_path):
     assert "memory_class" not in plain[0] and "memory_classes" not in plain.policy_overrides()
 
 
+def _meta(path: Path, **fields) -> Path:
+    with h5py.File(path, "r+") as f:
+        for demo in f["data"]:
+            meta = json.loads(f["data"][demo].attrs["ep_meta"])
+            f["data"][demo].attrs["ep_meta"] = json.dumps({**meta, **fields})
+    return path
+
+
+def test_the_class_count_is_the_tasks_not_the_largest_class_the_demos_show(tmp_path):
+    """Recorded num_choices sizes the head even when the training demos miss a class; a file
+    without it falls back to the largest class seen + 1; contradictions are refused."""
+    path = _label(_meta(write_demo_file(tmp_path / "d.hdf5", lengths=(5, 5)), num_choices=4),
+                  {"demo_0": 0, "demo_1": 2})
+    assert _ds(path, memory_labels=True).policy_overrides()["memory_classes"] == 4
+    _label(path, {"demo_1": 5})
+    with pytest.raises(ValueError, match=r"memory class 5 is out of range.*num_choices'\] = 4"):
+        _ds(path, memory_labels=True)
+    old = _label(write_demo_file(tmp_path / "old.hdf5", lengths=(5, 5)), {"demo_0": 0, "demo_1": 2})
+    assert _ds(old, memory_labels=True).policy_overrides()["memory_classes"] == 3
+    with h5py.File(old, "r+") as f:
+        meta = json.loads(f["data/demo_0"].attrs["ep_meta"])
+        f["data/demo_0"].attrs["ep_meta"] = json.dumps({**meta, "num_choices": 3})
+        meta = json.loads(f["data/demo_1"].attrs["ep_meta"])
+        f["data/demo_1"].attrs["ep_meta"] = json.dumps({**meta, "num_choices": 4})
+    with pytest.raises(ValueError, match=r"disagree on the number of memory classes.*\[3, 4\]"):
+        _ds(old, memory_labels=True)
+
+
 def test_data_without_memory_labels_is_refused_by_name(tmp_path):
     path = _label(write_demo_file(tmp_path / "d.hdf5", lengths=(5, 5)), {"demo_0": 1})
     with pytest.raises(ValueError, match=r"demo_1 has no memory label.*remembench collect"):

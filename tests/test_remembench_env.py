@@ -54,6 +54,7 @@ def test_gym_make_and_observation_contract():
     assert info["task"] == "CookMeat" and info["variant"] == "lite"
     meta = env.unwrapped.ep_meta()
     assert meta["instruction"] == obs["instruction"] and meta["memory_variable"] == "elapsed_time_since_on"
+    assert meta["num_choices"] == env.unwrapped.sim_env.num_choices and 0 <= meta["memory_class"] < meta["num_choices"]
     assert env.unwrapped.env_args()["env_name"] == "remembench/CookMeat-lite-v0"
     assert "<mujoco" in env.unwrapped.model_xml()[:200]
     env.close()

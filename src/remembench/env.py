@@ -200,7 +200,8 @@ class RememEnv(gym.Env):
         return {"task": self.task, "variant": self.variant, "lang": s.instruction, "instruction": s.instruction,
                 "params": _jsonable(s.params), "memory_variable": self.sim_env.MEMORY_VARIABLE,
                 "memory_value": _jsonable(s.memory_value), "memory_class": s.memory_class,
-                "episode_seed": self._episode_seed}
+                # how many classes memory_class ranges over, so a reader need not infer it from the classes seen
+                "num_choices": int(self.sim_env.num_choices), "episode_seed": self._episode_seed}
 
     def env_args(self) -> dict:
         return {"env_name": f"remembench/{self.task}-{self.variant}-v0", "type": "remembench",

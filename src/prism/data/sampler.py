@@ -252,14 +252,26 @@ class HistoryDataset(Dataset):
         self.num_objects = int(self._coords.shape[1]) if with_coords else None
 
     def _read_memory_classes(self, f) -> np.ndarray:
-        classes = []
+        """Each demo's memory class; sets ``num_memory_classes`` from ep_meta['num_choices'] where every
+        demo records it (else one more than the largest class seen, for files collected before it was)."""
+        classes, counts = [], set()
         for d in self.demo_keys:
-            value = f.ep_meta(d).get("memory_class")
+            meta = f.ep_meta(d)
+            value = meta.get("memory_class")
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
                 raise ValueError(f"{self.path}: {d} has no memory label (ep_meta['memory_class'] is {value!r}); "
                                  "data.memory_labels needs demonstrations collected by `remembench collect`, "
                                  "which records each episode's memory class")
             classes.append(int(value))
+            counts.add(meta.get("num_choices"))
+        counts.discard(None)
+        if len(counts) > 1:
+            raise ValueError(f"{self.path}: demonstrations disagree on the number of memory classes "
+                             f"(ep_meta['num_choices'] {sorted(counts)}); train on one task per file")
+        self.num_memory_classes = max(2, int(counts.pop()) if counts else max(classes) + 1)
+        if max(classes) >= self.num_memory_classes:
+            raise ValueError(f"{self.path}: memory class {max(classes)} is out of range for "
+                             f"ep_meta['num_choices'] = {self.num_memory_classes}")
         return np.array(classes, dtype=np.int64)
 
     def _load_resident(self) -> dict[tuple[int, str], np.ndarray]:
@@ -412,7 +424,7 @@ class HistoryDataset(Dataset):
         if self.num_objects is not None:
             out["num_objects"] = self.num_objects
         if self._memory_class is not None:
-            out["memory_classes"] = max(2, int(self._memory_class.max()) + 1)
+            out["memory_classes"] = self.num_memory_classes
         return out
 
     def observation_adapter(self) -> ObservationAdapter:
