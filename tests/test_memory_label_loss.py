@@ -28,12 +28,17 @@ TINY = dict(d_model=32, n_layers=3, n_heads=2, head_hidden=32, state_dim=3, acti
             chunk_size=2, text_dim=8, memory_steps=8, use_language=False)
 
 
-def _label(path: Path, classes: dict[str, int]) -> Path:
+def _meta(path: Path, fields: dict[str, dict]) -> Path:
+    """Add ``fields[demo]`` to each listed demo's ep_meta."""
     with h5py.File(path, "r+") as f:
-        for demo, value in classes.items():
+        for demo, extra in fields.items():
             meta = json.loads(f["data"][demo].attrs["ep_meta"])
-            f["data"][demo].attrs["ep_meta"] = json.dumps({**meta, "memory_class": value})
+            f["data"][demo].attrs["ep_meta"] = json.dumps({**meta, **extra})
     return path
+
+
+def _label(path: Path, classes: dict[str, int]) -> Path:
+    return _meta(path, {demo: {"memory_class": value} for demo, value in classes.items()})
 
 
 def _ds(path, **kw):
@@ -53,30 +58,18 @@ def test_every_window_carries_its_episodes_memory_class(tmp_path):
     assert "memory_class" not in plain[0] and "memory_classes" not in plain.policy_overrides()
 
 
-def _meta(path: Path, **fields) -> Path:
-    with h5py.File(path, "r+") as f:
-        for demo in f["data"]:
-            meta = json.loads(f["data"][demo].attrs["ep_meta"])
-            f["data"][demo].attrs["ep_meta"] = json.dumps({**meta, **fields})
-    return path
-
-
 def test_the_class_count_is_the_tasks_not_the_largest_class_the_demos_show(tmp_path):
     """Recorded num_choices sizes the head even when the training demos miss a class; a file
     without it falls back to the largest class seen + 1; contradictions are refused."""
-    path = _label(_meta(write_demo_file(tmp_path / "d.hdf5", lengths=(5, 5)), num_choices=4),
-                  {"demo_0": 0, "demo_1": 2})
+    path = _meta(write_demo_file(tmp_path / "d.hdf5", lengths=(5, 5)),
+                 {"demo_0": {"memory_class": 0, "num_choices": 4}, "demo_1": {"memory_class": 2, "num_choices": 4}})
     assert _ds(path, memory_labels=True).policy_overrides()["memory_classes"] == 4
     _label(path, {"demo_1": 5})
     with pytest.raises(ValueError, match=r"memory class 5 is out of range.*num_choices'\] = 4"):
         _ds(path, memory_labels=True)
     old = _label(write_demo_file(tmp_path / "old.hdf5", lengths=(5, 5)), {"demo_0": 0, "demo_1": 2})
     assert _ds(old, memory_labels=True).policy_overrides()["memory_classes"] == 3
-    with h5py.File(old, "r+") as f:
-        meta = json.loads(f["data/demo_0"].attrs["ep_meta"])
-        f["data/demo_0"].attrs["ep_meta"] = json.dumps({**meta, "num_choices": 3})
-        meta = json.loads(f["data/demo_1"].attrs["ep_meta"])
-        f["data/demo_1"].attrs["ep_meta"] = json.dumps({**meta, "num_choices": 4})
+    _meta(old, {"demo_0": {"num_choices": 3}, "demo_1": {"num_choices": 4}})
     with pytest.raises(ValueError, match=r"disagree on the number of memory classes.*\[3, 4\]"):
         _ds(old, memory_labels=True)
 

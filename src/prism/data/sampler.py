@@ -164,7 +164,8 @@ class HistoryDataset(Dataset):
                 raise ValueError(f"{self.path}: state_keys {bad} are not obs keys; obs keys: {f.obs_keys}")
             self._load_lowdim(f)
             instructions = [f.instruction(d) for d in self.demo_keys]
-            self._memory_class = self._read_memory_classes(f) if memory_labels else None
+            self._memory_class, self._memory_class_count = (self._read_memory_classes(f) if memory_labels
+                                                            else (None, None))
             if final_states and not self.state_dim:
                 raise ValueError(f"{self.path}: final_states needs proprio state keys (the episode's last state is "
                                  "the target), but state_keys selects none")
@@ -251,9 +252,9 @@ class HistoryDataset(Dataset):
         self._coords_pad = np.concatenate(coords_pad) if with_coords else None
         self.num_objects = int(self._coords.shape[1]) if with_coords else None
 
-    def _read_memory_classes(self, f) -> np.ndarray:
-        """Each demo's memory class; sets ``num_memory_classes`` from ep_meta['num_choices'] where every
-        demo records it (else one more than the largest class seen, for files collected before it was)."""
+    def _read_memory_classes(self, f) -> tuple[np.ndarray, int]:
+        """Each demo's memory class, and how many classes there are: ep_meta['num_choices'] where the
+        demos record it (else one more than the largest class seen, for files collected before it was)."""
         classes, counts = [], set()
         for d in self.demo_keys:
             meta = f.ep_meta(d)
@@ -268,11 +269,11 @@ class HistoryDataset(Dataset):
         if len(counts) > 1:
             raise ValueError(f"{self.path}: demonstrations disagree on the number of memory classes "
                              f"(ep_meta['num_choices'] {sorted(counts)}); train on one task per file")
-        self.num_memory_classes = max(2, int(counts.pop()) if counts else max(classes) + 1)
-        if max(classes) >= self.num_memory_classes:
+        count = max(2, int(counts.pop()) if counts else max(classes) + 1)
+        if max(classes) >= count:
             raise ValueError(f"{self.path}: memory class {max(classes)} is out of range for "
-                             f"ep_meta['num_choices'] = {self.num_memory_classes}")
-        return np.array(classes, dtype=np.int64)
+                             f"ep_meta['num_choices'] = {count}")
+        return np.array(classes, dtype=np.int64), count
 
     def _load_resident(self) -> dict[tuple[int, str], np.ndarray]:
         out = {}
@@ -424,7 +425,7 @@ class HistoryDataset(Dataset):
         if self.num_objects is not None:
             out["num_objects"] = self.num_objects
         if self._memory_class is not None:
-            out["memory_classes"] = self.num_memory_classes
+            out["memory_classes"] = self._memory_class_count
         return out
 
     def observation_adapter(self) -> ObservationAdapter:
