@@ -119,6 +119,20 @@ def test_compare_means_over_tasks_and_unshared_tasks(tmp_path):
     assert "### RetrieveOil" in markdown(result)
 
 
+def test_one_label_spans_evaluations_of_different_tasks(tmp_path):
+    """A policy evaluated a task at a time: one label over its files, with its mean over all of them."""
+    cook = _write_eval(tmp_path / "cook", "CookMeat", [1, 1, 1, 0])
+    oil = _write_eval(tmp_path / "oil", "RetrieveOil", [0, 1])
+    base = _write_eval(tmp_path / "base", "RetrieveOil", [0, 0])
+    result = compare([load_evaluation(f"base={base}"), load_evaluation(f"prism={cook}"),
+                      load_evaluation(f"prism={oil}")])
+    assert [r["path"] for r in result["tasks"]["RetrieveOil"]["rows"]] == [str(base), str(oil)]
+    assert [d["label"] for d in result["tasks"]["RetrieveOil"]["against_first"]] == ["prism"]
+    assert result["means"] == {"prism": {"mean_success": pytest.approx((0.75 + 0.5) / 2), "tasks": 2}}
+    with pytest.raises(CompareError, match="'prism' names two evaluations of RetrieveOil"):
+        compare([load_evaluation(f"prism={oil}"), load_evaluation(f"prism={base}")])
+
+
 def test_bad_inputs_say_what_is_wrong(tmp_path):
     with pytest.raises(CompareError, match="no evaluation at"):
         load_evaluation(str(tmp_path / "missing.json"))

@@ -13,6 +13,9 @@ seeds both ran, pairs where only one of the two succeeded are counted and an exa
 McNemar test says how often chance alone would split them that unevenly. With 20 trials a
 Wilson interval reaches up to +-0.2; a difference the test puts at p > 0.05 is not told apart from noise.
 ``--plot`` draws the same rows: one panel per task, each evaluation's success with its interval.
+One label may name evaluations of different tasks (one policy evaluated a task at a time, e.g.
+``prism=a/RetrieveOil.json prism=a/CookMeat.json``): its rows share the name and the last table gives
+its mean over all of them; the same label twice on one task is refused.
 """
 
 from __future__ import annotations
@@ -126,11 +129,13 @@ def _row(ev: Evaluation, task: str) -> dict:
 def compare(evaluations: list[Evaluation]) -> dict:
     """Per task (in the order first met): every evaluation's row, and each later one against the first
     evaluation of that task on the same evaluation seeds."""
-    labels = [ev.label for ev in evaluations]
-    repeated = sorted({lab for lab in labels if labels.count(lab) > 1})
-    if repeated:
-        raise CompareError(f"the label(s) {', '.join(repeated)} name more than one evaluation: "
-                           "name each one, LABEL=PATH")
+    seen: dict[tuple[str, str], Evaluation] = {}  # a label may span tasks (one policy, a file per task), not repeat one
+    for ev in evaluations:
+        for task in ev.tasks:
+            other = seen.setdefault((ev.label, task), ev)
+            if other is not ev:
+                raise CompareError(f"the label {ev.label!r} names two evaluations of {task} ({other.path} and "
+                                   f"{ev.path}): name each one, LABEL=PATH")
     tasks: dict[str, dict] = {}
     for ev in evaluations:
         for task in ev.tasks:
@@ -144,11 +149,14 @@ def compare(evaluations: list[Evaluation]) -> dict:
             if first is not ev:
                 entry["against_first"].append({"label": ev.label, "first": first.label, "eval_seeds": row["eval_seeds"],
                                                **paired_difference(first.tasks[task], ev.tasks[task])})
+    by_label: dict[str, list[dict]] = {}  # label -> its task results, over every evaluation named so
+    for ev in evaluations:
+        by_label.setdefault(ev.label, []).extend(ev.tasks.values())
     means = {}
-    for ev in evaluations:  # an evaluation of several tasks: its mean over them, each task weighted once
-        rates = [r["successes"] / r["trials"] for r in ev.tasks.values() if r["trials"]]
-        if len(ev.tasks) > 1 and rates:
-            means[ev.label] = {"mean_success": sum(rates) / len(rates), "tasks": len(rates)}
+    for label, results in by_label.items():  # a label on several tasks: its mean over them, each task weighted once
+        rates = [r["successes"] / r["trials"] for r in results if r["trials"]]
+        if len(results) > 1 and rates:
+            means[label] = {"mean_success": sum(rates) / len(rates), "tasks": len(rates)}
     return {"tasks": tasks, "means": means}
 
 
@@ -236,7 +244,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("evaluations", nargs="+", metavar="EVAL",
                    help="an evaluation JSON or a folder with eval.json, optionally LABEL=EVAL; per task, the "
                         "first one on each set of evaluation seeds is the one the others on those seeds are "
-                        "compared with")
+                        "compared with. A label may name one evaluation per task (its mean over them is reported)")
     p.add_argument("--json", type=Path, help="also write the comparison here")
     p.add_argument("--plot", type=Path, help="also draw the comparison here (PNG): success with its interval, "
                                              "one panel per task")
