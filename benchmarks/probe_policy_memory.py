@@ -113,8 +113,13 @@ def replayed_labels(dataset: Path, demos: list[str], cache: Path | None) -> tupl
         if cache is not None:
             arrays = {f"{d}/{field}": lab[field] for d, lab in stored.items() for field in LABEL_FIELDS}
             tmp = cache.with_name(cache.name + ".tmp.npz")  # written whole, then renamed: never half a cache
-            np.savez(tmp, key=np.array(key), num_choices=np.array(k), **arrays)
-            tmp.replace(cache)
+            try:
+                np.savez(tmp, key=np.array(key), num_choices=np.array(k), **arrays)
+                tmp.replace(cache)
+            except OSError as e:  # a read-only dataset folder: the probe goes on, only the cache is lost
+                tmp.unlink(missing_ok=True)
+                print(f"label cache {cache} not written ({e}); the probe goes on without it. Give "
+                      "--label-cache PATH in a writable folder to keep the replayed labels", flush=True)
     return {d: stored[d] for d in demos}, k
 
 

@@ -149,7 +149,7 @@ def test_replayed_labels_are_cached_and_read_back_without_replaying(demos, tmp_p
             assert np.array_equal(again[d][field], labels[d][field])
 
 
-def test_a_label_cache_for_another_file_or_code_is_not_used(demos, tmp_path, monkeypatch):
+def test_a_label_cache_for_another_file_or_code_is_not_used_nor_one_that_cannot_be_written(demos, tmp_path, monkeypatch):
     path, keys = demos
     cache = tmp_path / "labels.npz"
     probe.phase_labels(path, keys[:1], cache)
@@ -162,6 +162,11 @@ def test_a_label_cache_for_another_file_or_code_is_not_used(demos, tmp_path, mon
     cache.write_bytes(b"not an npz")  # a corrupt cache is replayed over, not trusted
     probe.phase_labels(path, keys[:1], cache)
     assert replayed == ["/data/demo_0"] * 2
+    # a cache that cannot be written (a read-only dataset folder) costs the cache, not the labels
+    unwritable = tmp_path / "no_such_folder" / "labels.npz"
+    labels, k, _ = probe.phase_labels(path, keys[:1], unwritable)
+    assert replayed == ["/data/demo_0"] * 3 and k == 3 and set(labels) == {"demo_0"}
+    assert not unwritable.parent.exists()
 
 
 def test_the_label_cache_key_follows_the_file(tmp_path):
