@@ -93,7 +93,32 @@ def test_chunks_execute_memory_stride_actions_per_call():
 
     res = run_rollouts(PolicyAgent(Counting(True), adapter, memory_stride=2), cfg(trials=3), progress=False)
     assert res.success_rate == 1.0
-    assert len(calls) == 2  # one wave of 3 envs, 4 control steps, a call every 2 steps
+    assert len(calls) == 6  # one wave of 3 envs, each on its own: 4 control steps, a call every 2 steps
+    calls.clear()
+    res = run_rollouts(PolicyAgent(Counting(True), adapter, memory_stride=2, batched=True), cfg(trials=3),
+                       progress=False)
+    assert res.success_rate == 1.0 and len(calls) == 2  # the 3 envs as one batch
+
+
+class BatchSensitive(CueMemoryPolicy):
+    """Remembers the cue, but misreads it in a batch of several, as float arithmetic that changes
+    with the batch size can flip a marginal closed-loop trial."""
+
+    def select_action(self, obs):
+        out = super().select_action(obs)
+        return -out if obs["observation.state"].shape[0] > 1 else out
+
+
+def test_a_trial_does_not_depend_on_how_many_envs_run_beside_it():
+    def outcomes(num_envs, batched=False):
+        res = run_rollouts(PolicyAgent(BatchSensitive(True), adapter, memory_stride=1, batched=batched),
+                           cfg(trials=4, num_envs=num_envs, video_trials=0), progress=False)
+        return [(t.seed, t.success, t.steps) for t in res.trials]
+
+    alone = outcomes(1)
+    assert all(success for _, success, _ in alone)
+    assert outcomes(3) == alone  # each env streams its own copy of the policy, a batch of one
+    assert outcomes(3, batched=True) != alone  # one batch: the first wave's three trials misread the cue
 
 
 class ScriptedChunks(torch.nn.Module):
@@ -212,7 +237,7 @@ def test_members_with_one_adapter_share_one_encoding_per_call():
 
     members = [OffsetChunks(0.0), OffsetChunks(2.0)]
     out = _act(EnsembleAgent([(m, counting) for m in members], memory_stride=2), 2)
-    assert len(calls) == 2  # one encoding per call, not one per member
+    assert len(calls) == 2 * 2  # per call one encoding of each of the 2 envs, not one per member as well
     np.testing.assert_allclose(out[1][0, :, 0], [11.0, 12.0])
     assert all(m.seen_prev[1][0, 0].item() == pytest.approx(1.0) for m in members)
 

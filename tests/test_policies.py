@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -143,6 +144,25 @@ def test_streaming_equals_batch_within_and_beyond_memory(name, language):
     p = small(name, language=language)
     batch = batch_for(p, steps=9)
     assert torch.allclose(stream(p, batch), p.predict_action_chunk(batch), atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_the_evaluator_streams_each_environment_alone(name):
+    """Beside another environment (which finishes early) an environment gets exactly the actions it
+    gets alone: the evaluator's agent gives each its own streaming copy of the policy."""
+    from prism.evaluation.agents import PolicyAgent
+
+    p = small(name)
+    batch = batch_for(p, steps=6)
+    keys = [k for k in batch if k.startswith("observation.")] + ["task"]
+    envs = [[{k: batch[k][i] if k == "task" else batch[k][i, t] for k in keys} for t in range(6)] for i in range(2)]
+    agent = PolicyAgent(p, lambda obs: {k: torch.stack([o[k] for o in obs]) for k in keys}, memory_stride=1)
+    agent.reset(2)
+    together = [agent.act([envs[0][t] if t < 3 else None, envs[1][t]], [{}, {}]) for t in range(6)]
+    agent.reset(1)
+    alone = [agent.act([envs[1][t]], [{}]) for t in range(6)]
+    assert np.array_equal(np.stack([a[1] for a in together]), np.stack([a[0] for a in alone]))
+    assert not np.array_equal(together[0][0], together[0][1])  # the two environments differ
 
 
 @pytest.mark.parametrize("name", ALL)

@@ -186,10 +186,12 @@ def ensemble_name(ckpts: list[Checkpoint]) -> str:
 
 def evaluate_checkpoint(ckpt: Checkpoint | list[Checkpoint], cfg: RolloutConfig, device: str = "cpu",
                         progress: bool = True, threads: int = 1, temporal_ensemble: float | None = None,
-                        ensemble_reduce: str = "mean", journal: Path | None = None) -> RolloutResult:
+                        ensemble_reduce: str = "mean", journal: Path | None = None,
+                        batched_inference: bool = False) -> RolloutResult:
     """Closed-loop rollouts of a checkpoint, or of several acting as one ensemble (checked to fit together,
-    their chunks combined by ``ensemble_reduce``). The thread count is fixed because closed loops amplify float-level
-    differences: the same seeds then give the same trials on the same machine.
+    their chunks combined by ``ensemble_reduce``). The thread count is fixed, and each environment runs
+    through the policy alone (unless ``batched_inference``), because closed loops amplify float-level
+    differences: the same seeds then give the same trials on the same machine, whatever ``cfg.num_envs``.
 
     ``journal``: a file where finished trials are written down; a rerun of the same evaluation (same
     checkpoint weights and settings) skips them (``prism.evaluation.journal``)."""
@@ -202,19 +204,22 @@ def evaluate_checkpoint(ckpt: Checkpoint | list[Checkpoint], cfg: RolloutConfig,
     cfg = dataclasses.replace(cfg, camera_size=camera_size_for(ckpts, cfg.camera_size),
                               env_kwargs={**ckpts[0].env_options(), **cfg.env_kwargs})
     if journal is not None:
+        # how many environments run side by side changes a trial only when they share a batch
+        ignored = ("video_trials", "retries") + (() if batched_inference else ("num_envs",))
         identity = {"checkpoints": [{"path": str(c.path), "sha256": c.fingerprint()} for c in ckpts],
                     "memory_stride": ckpts[0].memory_stride, "temporal_ensemble": temporal_ensemble,
                     "ensemble_reduce": ensemble_reduce if len(ckpts) > 1 else None, "device": str(device),
-                    "threads": threads, **{k: v for k, v in dataclasses.asdict(cfg).items()
-                                           if k not in ("video_trials", "retries")}}
+                    "threads": threads, "batched_inference": batched_inference,
+                    **{k: v for k, v in dataclasses.asdict(cfg).items() if k not in ignored}}
         journal = TrialJournal(journal, identity)
     if len(ckpts) == 1:
         agent = PolicyAgent(ckpts[0].policy, ckpts[0].adapter, memory_stride=ckpts[0].memory_stride, device=device,
-                            temporal_ensemble=temporal_ensemble)
+                            temporal_ensemble=temporal_ensemble, batched=batched_inference)
     else:
         check_ensemble(ckpts)
         agent = EnsembleAgent([(c.policy, c.adapter) for c in ckpts], memory_stride=ckpts[0].memory_stride,
-                              device=device, temporal_ensemble=temporal_ensemble, reduce=ensemble_reduce)
+                              device=device, temporal_ensemble=temporal_ensemble, reduce=ensemble_reduce,
+                              batched=batched_inference)
     return run_rollouts(agent, cfg, progress=progress, journal=journal)
 
 
@@ -246,7 +251,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "env seed 1_000_000 + 10_000*s + i, disjoint from collection seeds)")
     p.add_argument("--json", type=Path, required=True, help="results file")
     p.add_argument("--out", type=Path, help="folder for videos, plots and results.md (default: beside --json)")
-    p.add_argument("--num-envs", type=int, default=2, help="parallel environment processes")
+    p.add_argument("--num-envs", type=int, default=2,
+                   help="parallel environment processes (each runs through the policy alone, so a trial's outcome "
+                        "does not depend on this number)")
+    p.add_argument("--batched-inference", action="store_true",
+                   help="run the parallel environments through the policy as one batch: faster on a GPU with many "
+                        "environments, but a trial's outcome then depends on --num-envs (float arithmetic)")
     p.add_argument("--videos", type=int, default=2,
                    help="trials per task saved as MP4 (videos/<task>-<variant>-<agent>-seed<S>-trial<i>-<outcome>.mp4)")
     p.add_argument("--camera-size", type=int,
@@ -293,8 +303,11 @@ def run(args: argparse.Namespace) -> int:
                             num_envs=args.num_envs, video_trials=args.videos, retries=args.retries,
                             camera_size=camera_size)
         results.append(evaluate_checkpoint(ckpts, cfg, args.device, temporal_ensemble=args.temporal_ensemble,
-                                           ensemble_reduce=args.ensemble, journal=trial_journal(args.json, t)))
+                                           ensemble_reduce=args.ensemble, journal=trial_journal(args.json, t),
+                                           batched_inference=args.batched_inference))
     extra = {"temporal_ensemble": args.temporal_ensemble, "camera_size": camera_size}
+    if args.batched_inference:
+        extra["batched_inference"] = True
     if ensemble:
         extra |= {"ensemble": [str(c.path) for c in ckpts], "ensemble_reduce": args.ensemble}
     name = ensemble_name(ckpts) if ensemble else ckpts[0].policy.name

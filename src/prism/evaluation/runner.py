@@ -168,9 +168,9 @@ def run_rollouts(agent: PolicyAgent | ExpertAgent, cfg: RolloutConfig, progress:
 
     ``journal`` (a ``prism.evaluation.journal.TrialJournal``): every finished trial is written down
     there, and the trials it already holds are not run again, so an interrupted evaluation resumes.
-    The remaining trials run in the same waves as they would have (a journal records whole waves), so
-    on one machine a resumed evaluation gives the uninterrupted one's trials; its videos (keyed by
-    trial seed) are of the first trials run in the last sitting."""
+    A trial does not depend on the trials run beside it (a ``PolicyAgent`` streams each environment
+    alone unless ``batched``), so on one machine a resumed evaluation gives the uninterrupted one's
+    trials; its videos (keyed by trial seed) are of the first trials run in the last sitting."""
     kwargs = {"camera_size": cfg.camera_size or DEFAULT_CAMERA_SIZE, **cfg.env_kwargs}
     spec = EnvSpec(cfg.env_id, kwargs, expert=getattr(agent, "expert_kwargs", None))
     seeds = cfg.trial_seeds()
@@ -244,9 +244,8 @@ def _run_wave(agent, pool: _Pool, wave: list[tuple[int, int]], cfg: RolloutConfi
     gate_trace: list[float] = []
     while any(active):
         if isinstance(agent, PolicyAgent):
-            # rows of finished envs keep their last observation; their actions are ignored
-            placeholder = next(o for o in obs if o is not None)
-            actions = agent.act([o if o is not None else placeholder for o in obs],
+            # finished envs are passed as None: the agent skips them (their actions are ignored)
+            actions = agent.act([o if active[i] else None for i, o in enumerate(obs)],
                                 [x if x is not None else {} for x in infos])
             if agent.gate_trace:
                 g = agent.gate_trace[-1]
