@@ -3,10 +3,11 @@
 Where a policy fails, the success rate does not say why; this rolls one trial in-process (no
 video, no worker processes) and prints, every ``--every`` control steps, the end-effector
 position, the gripper opening, whether the step is a decision step, and every fixture state
-(drawer openings, stove knobs, ...). The same trial seed as ``prism eval`` gives the same scene; the
-rollout itself can part from the one ``prism eval`` recorded (seen on RetrieveOil: small numeric
-differences, likely from eval batching its environments' forward passes, grow in a closed loop),
-so read a trace as a trial like that one, not as its replay.
+(drawer openings, stove knobs, ...). The same trial seed as ``prism eval`` gives the same scene and,
+on the same machine, the same rollout: the evaluator streams each environment alone, as this does
+(checked on three quickstart trials: 322, 189 and 330 steps in both). Evaluations run with
+``--batched-inference``, or before 2026-12-21, batched their environments' forward passes; their
+trials can part from a trace (small numeric differences grow in a closed loop).
 
     python benchmarks/trace_rollout.py RUN/policy --task RetrieveOil --seed 1000000 --json trace.json
 
