@@ -151,3 +151,28 @@ def test_bad_inputs_say_what_is_wrong(tmp_path):
         compare([load_evaluation(f"same={path}"), load_evaluation(f"same={path}")])
     with pytest.raises(SystemExit, match="prism compare: .*no evaluation"):
         prism_main(["compare", str(tmp_path / "nowhere")])
+
+
+def test_eval_batching_summary_pairs_trials_by_seed(tmp_path, capsys):
+    """benchmarks/eval_batching_summary.py: the same checkpoint batched and alone, flips counted each way."""
+    from _benchmark_helpers import load_benchmark
+
+    summary = load_benchmark("eval_batching_summary")
+    batched = _write_eval(tmp_path / "b", "CookMeat", [1, 1, 0, 0])
+    alone = _write_eval(tmp_path / "a", "CookMeat", [1, 0, 1, 1])
+    steps = json.loads(alone.read_text())
+    steps["tasks"]["CookMeat"]["per_trial"][0]["steps"] = 90  # a trial that ends the same way, sooner
+    alone.write_text(json.dumps(steps))
+    result = summary.summarise([(str(batched), str(alone))])
+    pair = result["pairs"][0]
+    assert (pair["successes_batched"], pair["successes_alone"], pair["trials"]) == (2, 3, 4)
+    assert (pair["only_batched"], pair["only_alone"], pair["other_length"]) == (1, 2, 1)
+    assert pair["p_value"] == pytest.approx(mcnemar_exact_p(1, 2))
+    assert result["total"]["only_alone"] == 2
+    out = tmp_path / "summary.json"
+    assert summary.main([f"{batched},{alone}", f"{batched},{alone}", "--json", str(out), "--note", "here"]) == 0
+    saved = json.loads(out.read_text())
+    assert saved["note"] == "here" and saved["total"]["trials"] == 8
+    assert "| **all** |" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="a pair is one checkpoint on one task"):
+        summary.compare_pair(str(batched), str(_write_eval(tmp_path / "o", "RetrieveOil", [1])))
