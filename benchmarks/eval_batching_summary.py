@@ -21,34 +21,32 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from prism.evaluation.compare import load_evaluation, mcnemar_exact_p  # noqa: E402
+from prism.evaluation.compare import load_evaluation, mcnemar_exact_p, paired_difference  # noqa: E402
 from prism.evaluation.report import write_json  # noqa: E402
 
 
-def _trials(path: str) -> tuple[str, dict[int, dict]]:
+def _task_result(path: str) -> tuple[str, dict]:
     ev = load_evaluation(path)
     if len(ev.tasks) != 1:
         raise ValueError(f"{path}: expected one task's evaluation, got {sorted(ev.tasks)}")
-    task, result = next(iter(ev.tasks.items()))
-    return task, {int(t["seed"]): t for t in result.get("per_trial", []) if t.get("error") is None}
+    return next(iter(ev.tasks.items()))
 
 
 def compare_pair(batched: str, alone: str) -> dict:
-    task, a = _trials(batched)
-    other, b = _trials(alone)
+    task, first = _task_result(batched)
+    other, second = _task_result(alone)
     if other != task:
         raise ValueError(f"{batched} evaluates {task}, {alone} {other}: a pair is one checkpoint on one task")
-    seeds = sorted(set(a) & set(b))
-    if not seeds:
+    paired = paired_difference(first, second)  # flips on the shared trial seeds, with McNemar's p
+    if not paired["paired_trials"]:
         raise ValueError(f"{batched} and {alone} share no trial seed: evaluate both on the same --seeds")
-    only_batched = sum(a[s]["success"] and not b[s]["success"] for s in seeds)
-    only_alone = sum(b[s]["success"] and not a[s]["success"] for s in seeds)
+    a, b = ({int(t["seed"]): t for t in r["per_trial"] if t.get("error") is None} for r in (first, second))
+    seeds = sorted(set(a) & set(b))
     return {"task": task, "batched": batched, "alone": alone, "trials": len(seeds),
             "successes_batched": sum(bool(a[s]["success"]) for s in seeds),
             "successes_alone": sum(bool(b[s]["success"]) for s in seeds),
             "other_length": sum(a[s]["steps"] != b[s]["steps"] for s in seeds),
-            "only_batched": only_batched, "only_alone": only_alone,
-            "p_value": mcnemar_exact_p(only_batched, only_alone)}
+            "only_batched": paired["only_first"], "only_alone": paired["only_second"], "p_value": paired["p_value"]}
 
 
 def summarise(pairs: list[tuple[str, str]]) -> dict:
