@@ -1,4 +1,4 @@
-"""The efficiency benchmark at toy size: the records it promises, for both attention kernels."""
+"""The benchmarks at toy size: the records they promise (efficiency for both attention kernels, evaluator inference cost)."""
 
 from __future__ import annotations
 
@@ -29,3 +29,20 @@ def test_efficiency_benchmark_writes_records_and_plot(tmp_path, attention):
     kv = {x["arch"]: x["kv_bytes"] for x in recs if x["protocol"] == "stream" and x["n"] == 8}
     assert kv["prism"] < kv["full"]  # PRISM caches compressed tokens, full caches every token
     assert out.with_suffix(".png").stat().st_size > 0
+
+
+def test_eval_inference_benchmark_times_both_modes_and_refuses_bad_arguments(tmp_path):
+    """benchmarks/bench_eval_inference.py: a row per mode and environment count, saved with its plot."""
+    from _benchmark_helpers import load_benchmark
+
+    bench = load_benchmark("bench_eval_inference")
+    out, png = tmp_path / "cost.json", tmp_path / "cost.png"
+    result = bench.main(["--envs", "1", "3", "--fill", "2", "--calls", "1", "--repeats", "1",
+                         "--out", str(out), "--plot", str(png)])
+    cells = {(r["num_envs"], r["batched"]) for r in result["rows"]}
+    assert cells == {(1, False), (1, True), (3, False), (3, True)}
+    assert all(r["seconds_per_call"] > 0 for r in result["rows"])
+    assert json.loads(out.read_text())["ratio_alone_over_batched"].keys() == {"1", "3"}
+    assert png.stat().st_size > 0
+    with pytest.raises(SystemExit):
+        bench.main(["--envs", "0"])
