@@ -58,7 +58,14 @@ def test_merge_refuses_grids_trained_differently(tmp_path):
     c = _grid(tmp_path, "c", [_cell("prism", "RetrieveOil", 2)], temporal_ensemble=0.1)
     with pytest.raises(ValueError, match="temporal_ensemble: None .* vs 0.1"):
         merge_grids([a, c], tmp_path / "merged")
+    # evaluated with each environment alone against batched (a grid that does not say: written before
+    # 2026-12-21, when every evaluation batched its environments)
+    d = _grid(tmp_path, "d", [_cell("prism", "RetrieveOil", 2)], inference="alone")
+    with pytest.raises(ValueError, match="inference: 'batched' .* vs 'alone'"):
+        merge_grids([a, d], tmp_path / "merged")
     assert not (tmp_path / "merged").exists()
+    e = _grid(tmp_path, "e", [_cell("prism", "CookMeat", 8)], inference="alone")
+    assert merge_grids([d, e], tmp_path / "merged")["inference"] == "alone"
 
 
 def test_merge_refuses_double_counting_and_unfinished_or_foreign_files(tmp_path):

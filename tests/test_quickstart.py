@@ -157,6 +157,26 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     assert grid["training"]["model.d_model"] == trained_on["model"]["d_model"]
     assert "data.path" not in grid["training"] and "seed" not in grid["training"]
     assert trained_on["data"]["path"] == str(demo_file)
+    # --batched-inference: the environments as one batch, in a folder of its own; the default run's is untouched
+    run_dir = reuse / "runs" / "CookMeat-lite-prism-seed0"
+    alone = (run_dir / "eval" / "eval.json").read_text()
+    assert json.loads(alone)["settings"]["inference"] == "alone" and grid["inference"] == "alone"
+    grid_args = ["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2", "--trials", "1",
+                 "--perturb", "0.1", "--data-from", str(out / "data"), "--out", str(reuse), *toy]
+    assert main([*grid_args, "--batched-inference", "--num-envs", "1"]) == 0
+    assert json.loads((reuse / "results.json").read_text())["inference"] == "batched"
+    batched = json.loads((run_dir / "eval-batched" / "eval.json").read_text())["settings"]
+    assert (batched["inference"], batched["num_envs"]) == ("batched", 1)
+    assert (run_dir / "eval" / "eval.json").read_text() == alone
+    # an evaluation saved before the evaluator said how it ran (so: batched) is run again, and kept beside
+    legacy = json.loads(alone)
+    del legacy["settings"]["inference"]
+    (run_dir / "eval" / "eval.json").write_text(json.dumps(legacy))
+    capsys.readouterr()
+    assert main(grid_args) == 0
+    assert "so it runs again (the earlier one is kept as eval.batched.json)" in capsys.readouterr().out
+    assert json.loads((run_dir / "eval" / "eval.batched.json").read_text()) == legacy
+    assert json.loads((run_dir / "eval" / "eval.json").read_text())["settings"]["inference"] == "alone"
     # prism experiment demos: success against the number of demonstrations, each run on the first N of one file
     demos = tmp_path / "demos"
     with pytest.raises(ValueError, match="fewer than the largest --demos 2"):
@@ -293,6 +313,11 @@ def test_a_saved_evaluation_matches_only_the_same_settings_and_weights():
     # saved before weights were fingerprinted: the rest decides, so an old grid resumes as it was
     legacy = {k: v for k, v in now.items() if k != "weights_sha256"}
     assert _same_evaluation(legacy, now) and not _same_evaluation(legacy | {"trials": 10}, now)
+    # saved before the evaluator recorded how it ran the environments: it batched them (any num_envs)
+    alone, batched = now | {"inference": "alone"}, now | {"inference": "batched", "num_envs": 4}
+    assert _same_evaluation(dict(alone), alone) and _same_evaluation(dict(batched), batched)
+    assert not _same_evaluation(alone, batched) and not _same_evaluation(batched | {"num_envs": 2}, batched)
+    assert _same_evaluation(dict(now), batched) and not _same_evaluation(dict(now), alone)
 
 
 def test_grid_trains_and_evaluates_a_pixel_policy_at_its_camera_size(tmp_path):

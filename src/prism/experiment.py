@@ -37,11 +37,13 @@ def _cell_row(policy: str, task: str, policy_dir, result: dict, seed: int, secon
 CHECKPOINTS = ("final", "best-val")
 
 
-def _eval_folder(temporal_ensemble: float | None, checkpoint: str = "final", validation: bool = False) -> str:
+def _eval_folder(temporal_ensemble: float | None, checkpoint: str = "final", validation: bool = False,
+                 batched_inference: bool = False) -> str:
     """A run's evaluation folder: one per execution setting, evaluated policy and seed set (test or
     validation), so a second setting never overwrites the first."""
     name = "eval" if checkpoint == "final" else "eval-bestval"
     name = name if temporal_ensemble is None else f"{name}-te{temporal_ensemble:g}"
+    name = f"{name}-batched" if batched_inference else name
     return f"{name}-select" if validation else name
 
 
@@ -143,7 +145,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
              train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None,
              data_from: Path | None = None, checkpoint: str = "final", parallel_tasks: bool | None = None,
              camera_size: int = DEFAULT_CAMERA_SIZE,
-             select_on: tuple[int, ...] = (), ensemble: str | None = None) -> dict:
+             select_on: tuple[int, ...] = (), ensemble: str | None = None, batched_inference: bool = False) -> dict:
     from .grid_merge import declared_training
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
@@ -196,15 +198,17 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     for runs, trained in trained_batches():
         for (task, policy, seed, name), (final_dir, seconds_train) in zip(runs, trained):
             policy_dir, extra = _selected_policy(final_dir, checkpoint)
-            result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
-                                                   out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint),
+            folder = out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint, False, batched_inference)
+            result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir, folder,
                                                    trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=1,
-                                                   temporal_ensemble=temporal_ensemble)
+                                                   temporal_ensemble=temporal_ensemble,
+                                                   batched_inference=batched_inference)
             if select_on:  # the same trials on the validation seeds, for choosing among training seeds
                 val, _ = evaluate_policy(policy, task, variant, policy_dir,
-                                         out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint, True),
+                                         out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint, True,
+                                                                            batched_inference),
                                          trials=trials, eval_seeds=tuple(select_on), num_envs=num_envs, videos=0,
-                                         temporal_ensemble=temporal_ensemble)
+                                         temporal_ensemble=temporal_ensemble, batched_inference=batched_inference)
                 extra["validation"] = {"seeds": list(select_on), "success": val["success"],
                                           "successes": val["successes"], "trials": val["trials"],
                                           "reached_decision": val.get("reached_decision")}
@@ -219,7 +223,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
               ", reported on test seeds " + ", ".join(map(str, eval_seeds)) + ":\n\n" + selection_markdown(selection)
     ensembles = evaluate_seed_ensembles(cells, out, ensemble, variant=variant, trials=trials, eval_seeds=eval_seeds,
                                         select_on=select_on, num_envs=num_envs, temporal_ensemble=temporal_ensemble,
-                                        checkpoint=checkpoint) if ensemble else []
+                                        checkpoint=checkpoint, batched_inference=batched_inference) if ensemble else []
     if ensembles:
         from .seed_ensembles import ensemble_markdown
 
@@ -231,7 +235,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
             "variant": variant, "recipe": recipe, "overrides": list(overrides), "training": training,
             "collect_perturb": perturb,
             "encoder_id": encoder_id, "camera_size": camera_size, "temporal_ensemble": temporal_ensemble,
-            "checkpoint": checkpoint,
+            "checkpoint": checkpoint, "inference": "batched" if batched_inference else "alone",
             "select_on": list(select_on), "selection": selection, "ensemble": ensemble, "ensembles": ensembles,
             "data_dir": str(data_dir)}
     write_json(out / "results.json", data)
@@ -242,21 +246,23 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
 def evaluate_seed_ensembles(cells: list[dict], out: Path, reduce: str, *, variant: str, trials: int,
                             eval_seeds: tuple[int, ...], select_on: tuple[int, ...] = (), num_envs: int = 2,
                             temporal_ensemble: float | None = None, checkpoint: str = "final",
-                            per: str | None = None, videos: int = 1) -> list[dict]:
+                            per: str | None = None, videos: int = 1, batched_inference: bool = False) -> list[dict]:
     """Per task and policy (and per value of a scaling study's cell field ``per``: "n" or "demos") with
     two or more training seeds: their policies evaluated as one ensemble on the test seeds (and the
     validation seeds where given), each evaluation resumable."""
     from .pipeline import evaluate_policy
     from .seed_ensembles import ensemble_folder, ensemble_groups, ensemble_row
 
-    execution = _eval_folder(temporal_ensemble, checkpoint)[len("eval"):]  # e.g. "-bestval", as runs' folders
+    # e.g. "-bestval", as the runs' folders
+    execution = _eval_folder(temporal_ensemble, checkpoint, False, batched_inference)[len("eval"):]
     rows = []
     for key, mine in ensemble_groups(cells, ("task", "policy", per) if per else ("task", "policy")).items():
         task, policy = key[:2]
         label = f"{policy}-{per}{key[2]}" if per else policy  # the folder and file names
         dirs, seeds = [Path(c["checkpoint"]) for c in mine], [c["seed"] for c in mine]
         name = f"{label}-ensemble{len(mine)}"
-        kw = dict(trials=trials, num_envs=num_envs, temporal_ensemble=temporal_ensemble, ensemble_reduce=reduce)
+        kw = dict(trials=trials, num_envs=num_envs, temporal_ensemble=temporal_ensemble, ensemble_reduce=reduce,
+                  batched_inference=batched_inference)
         folder = ensemble_folder(out, task, variant, label, seeds, reduce, execution=execution)
         result, _ = evaluate_policy(name, task, variant, dirs, folder, eval_seeds=eval_seeds, videos=videos, **kw)
         validation = None
@@ -315,7 +321,7 @@ def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: s
                perturb: float = 0.0, temporal_ensemble: float | None = None, data_from: Path | None = None,
                checkpoint: str = "final", ensemble: str | None = None,
                camera_size: int = DEFAULT_CAMERA_SIZE, cell_overrides: dict[int, list[str]] | None = None,
-               extra_results: dict | None = None) -> dict:
+               extra_results: dict | None = None, batched_inference: bool = False) -> dict:
     from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
                            run_config_for, train_in_parallel)
     from .seed_ensembles import check_ensemble_choice
@@ -353,22 +359,24 @@ def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: s
     for (v, seed, name), config, (final_dir, seconds_train) in zip(runs, configs, trained):
         policy_dir, extra = _selected_policy(final_dir, checkpoint)
         result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir,
-                                               out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint),
+                                               out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint, False,
+                                                                                  batched_inference),
                                                trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=0,
-                                               temporal_ensemble=temporal_ensemble)
+                                               temporal_ensemble=temporal_ensemble, batched_inference=batched_inference)
         cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval,
                                {sweep: v, "train_steps": config.train.max_steps, **extra}))
         print(f"{sweep}={v} seed={seed}: success {result['success']:.2f} ({result['successes']}/{result['trials']})")
         write_json(out / "results.json", {"cells": cells})
     ensembles = evaluate_seed_ensembles(cells, out, ensemble, variant=variant, trials=trials, eval_seeds=eval_seeds,
                                         num_envs=num_envs, temporal_ensemble=temporal_ensemble,
-                                        checkpoint=checkpoint, per=sweep, videos=0) if ensemble else []
+                                        checkpoint=checkpoint, per=sweep, videos=0,
+                                        batched_inference=batched_inference) if ensemble else []
     data = {"task": task, "variant": variant, "policy": policy, "sweep": sweep, "cells": cells,
             ("memory_steps" if sweep == "n" else "demos"): list(values),
             "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "collect_perturb": perturb, "encoder_id": encoder_id, "camera_size": camera_size,
-            "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint, "ensemble": ensemble,
-            "ensembles": ensembles, "data_dir": str(data_dir), **(extra_results or {})}
+            "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint,
+            "inference": "batched" if batched_inference else "alone", "ensemble": ensemble, "ensembles": ensembles, "data_dir": str(data_dir), **(extra_results or {})}
     md = scaling_markdown(cells, checked.data.memory_stride, sweep)
     if ensembles:
         md += f"\nThe training seeds' policies acting as one ({ensemble} of their chunks):\n\n" + \
@@ -481,6 +489,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_argument("--temporal-ensemble", type=float, metavar="M",
                         help="evaluate with ACT-style temporal ensembling of overlapping chunks (prism eval "
                              "--temporal-ensemble); default off")
+    common.add_argument("--batched-inference", action="store_true",
+                        help="run the environments of a wave through the policy as one batch (prism eval "
+                             "--batched-inference: may pay on a GPU with many environments, but a trial then "
+                             "depends on --num-envs); default: each environment alone, in its own folder")
     common.add_argument("--checkpoint", choices=CHECKPOINTS, default="final",
                         help="which policy of each run to evaluate: the last step's (final, default) or the one "
                              "with the lowest validation loss (best-val; needs data.val_demos=K among the overrides)")
@@ -551,7 +563,7 @@ def run(args: argparse.Namespace) -> int:
                   overrides=args.overrides,
                   encoder_id=args.encoder, train_processes=args.train_processes, perturb=args.perturb,
                   temporal_ensemble=args.temporal_ensemble, data_from=args.data_from, checkpoint=args.checkpoint,
-                  camera_size=args.camera_size)
+                  camera_size=args.camera_size, batched_inference=args.batched_inference)
     if args.experiment == "grid":
         run_grid(args.tasks, args.policies, args.seeds, args.out, parallel_tasks=args.parallel_tasks,
                  select_on=tuple(args.select_on), ensemble=args.ensemble, **common)

@@ -24,12 +24,12 @@ from .seed_selection import select_training_seeds, selection_markdown
 
 # grid settings every merged grid must share: the data and how the policies act
 MUST_MATCH = ("variant", "episodes", "collect_perturb", "encoder_id", "camera_size", "temporal_ensemble",
-              "checkpoint", "select_on")
+              "checkpoint", "select_on", "inference")
 # how the policies were trained, as the grid states it (checked when a run is not on this machine)
 TRAINING = ("recipe", "overrides")
 # settings that older grids did not record yet, and what they always were then
 _DEFAULTS = {"encoder_id": "patch4", "camera_size": DEFAULT_CAMERA_SIZE, "temporal_ensemble": None, "checkpoint": "final",
-             "select_on": []}
+             "select_on": [], "inference": "batched"}
 # run settings that name the run or follow from its task (data.text_encoder is compared as resolved,
 # the saved policy's, not as requested); train.py's RESUMABLE_CHANGES, which do not change a result, too
 _PER_RUN = {"name", "seed", "data.path", "data.text_encoder", "policy.action_dim", "policy.state_dim"}

@@ -195,22 +195,38 @@ def _last_logged_step(path: Path) -> int:
         return 0
 
 
+_INFERENCE_WORDS = {"alone": "each alone through the policy", "batched": "through the policy as one batch"}
+
+
+def _saved_settings(saved: dict) -> dict:
+    """A saved evaluation's settings as written now: one saved before the evaluator recorded how it ran
+    the environments (``inference``) ran them as one batch (the only way before 2026-12-21)."""
+    return saved if "inference" in saved else {**saved, "inference": "batched"}
+
+
 def _same_evaluation(saved: dict | None, settings: dict) -> bool:
     """Whether a saved evaluation's settings are these. One saved before weights were fingerprinted
-    (no ``weights_sha256``) matches on the rest, so older grids resume without rerunning evaluations."""
+    (no ``weights_sha256``) matches on the rest, so older grids resume without rerunning evaluations;
+    one saved before ``inference`` was recorded matches a batched evaluation with any ``num_envs``
+    (it was batched and did not record how many environments)."""
     if not isinstance(saved, dict):
         return False
     if "weights_sha256" not in saved:
         settings = {k: v for k, v in settings.items() if k != "weights_sha256"}
-    return saved == settings
+    if "inference" not in saved:
+        settings = {k: v for k, v in settings.items() if k != "num_envs"}
+    return _saved_settings(saved) == settings
 
 
 def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | list[Path], eval_dir: Path, *,
                     trials: int = 20, eval_seeds: tuple[int, ...] = (0,), num_envs: int = 2, videos: int = 1,
-                    temporal_ensemble: float | None = None, ensemble_reduce: str = "mean") -> tuple[dict, float]:
+                    temporal_ensemble: float | None = None, ensemble_reduce: str = "mean",
+                    batched_inference: bool = False) -> tuple[dict, float]:
     """Closed-loop evaluation of a trained policy, or of several policy folders acting as one ensemble
     (their chunks combined by ``ensemble_reduce``); a finished evaluation with the same settings is
-    read back instead of rerun, an interrupted one runs only its unfinished trials. Returns (RolloutResult.to_dict(), seconds)."""
+    read back instead of rerun, an interrupted one runs only its unfinished trials. Each environment
+    runs through the policy alone unless ``batched_inference`` (then the outcome depends on
+    ``num_envs``, which is recorded). Returns (RolloutResult.to_dict(), seconds)."""
     from .evaluate import Checkpoint, camera_size_for, evaluate_checkpoint, write_report
     from .evaluation.journal import folder_fingerprint
     from .evaluation.runner import RolloutConfig
@@ -225,6 +241,9 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
         settings["temporal_ensemble"] = temporal_ensemble
     if ensemble:
         settings["ensemble_reduce"] = ensemble_reduce
+    settings["inference"] = "batched" if batched_inference else "alone"
+    if batched_inference:  # a batch's size changes its float arithmetic, so the trials
+        settings["num_envs"] = num_envs
     # the weights too: a policy retrained in place under the same path is another policy
     # (a missing folder: Checkpoint.load below says what is wrong)
     prints = [folder_fingerprint(p) if Path(p).is_dir() else None for p in policy_dirs]
@@ -234,6 +253,14 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
         saved = json.loads(result_file.read_text())
         if _same_evaluation(saved.get("settings"), settings):
             return saved["tasks"][task], 0.0
+        before = saved.get("settings")
+        if isinstance(before, dict) and _saved_settings(before).get("inference") != settings["inference"]:
+            # another evaluator's measurement of the same policy: kept beside, not overwritten
+            kept = result_file.with_name(f"eval.{_saved_settings(before)['inference']}.json")
+            result_file.replace(kept)
+            print(f"{result_file} ran the environments {_INFERENCE_WORDS[_saved_settings(before)['inference']]}; "
+                  f"this evaluation runs them {_INFERENCE_WORDS[settings['inference']]}, so it runs again "
+                  f"(the earlier one is kept as {kept.name})")
     ckpts = [Checkpoint.load(p) for p in policy_dirs]
     for ckpt, p, fingerprint in zip(ckpts, policy_dirs, prints):
         if ckpt.path == Path(p):  # the folder fingerprinted above: the trial journal need not read it again
@@ -247,7 +274,7 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
     # several checkpoints are checked to fit together there
     journal = eval_dir / "trials.jsonl"  # an interrupted evaluation resumes from its finished trials
     rollout = evaluate_checkpoint(ckpts, cfg, temporal_ensemble=temporal_ensemble, ensemble_reduce=ensemble_reduce,
-                                  journal=journal)
+                                  journal=journal, batched_inference=batched_inference)
     label = ", ".join(settings["checkpoint"]) if ensemble else settings["checkpoint"]
     write_report([rollout], eval_dir, result_file, policy, label, ckpts[0].memory_stride, extra={"settings": settings})
     journal.unlink(missing_ok=True)
