@@ -12,11 +12,11 @@ succeeded had it chosen right (trials that chose right fail too, e.g. at the gra
 failures before the decision, or after a right choice, as not memory's (a policy that stalls may
 also lack the phase of its task, which a memory could hold; this does not bound that).
 
-With per-trial milestones (``prism eval`` JSON) the failed trials are counted exactly; with only a
-cell's milestone counts (grid results) they are bounded from the counts: the error flags of a task
-that are mutually exclusive in a trial are summed, and for CookMeatAndVegetable a burner turned off
-at the wrong time after a vegetable added on time counts only when the vegetable was (at most
-``add_on_time`` trials).
+Evaluations since 2026-12-21 count them trial by trial (``memory_failures``, ``prism eval``'s "failed in
+memory" column; the flags are each task's ``MEMORY_ERRORS``), as does this script from a report's
+per-trial milestones. From a cell's milestone counts alone (older grid results) they are bounded: the
+flags of a task that exclude each other within a trial are summed, and CookMeatAndVegetable's burner
+turned off at the wrong time counts only in trials that added the vegetable on time (``add_on_time``).
 
     python benchmarks/failure_breakdown.py benchmarks/results/switches_lite8.json#arms.switches.cells
     python benchmarks/failure_breakdown.py benchmarks/results/memory_stride4.json#cells --part test \\
@@ -33,29 +33,24 @@ import json
 import sys
 from pathlib import Path
 
-# per task: groups of memory-error milestones; the flags within a group exclude each other in a trial
-MEMORY_ERRORS: dict[str, list[list[str]]] = {
-    "RetrieveFruit": [["reopened_wrong"]],
-    "RetrieveOil": [["reopened_wrong"]],
-    "WashAndReturnToContainer": [["put_on_wrong_saucer"]],
-    "WashAndReturnToOriginalSpot": [["put_down_wrong_spot"]],
-    "CookMeat": [["off_early", "off_late"]],
-    # the vegetable goes in early, on time or late, or the burner goes off first; then the burner's timing
-    "CookMeatAndVegetable": [["add_early", "add_late", "off_before_adding"], ["off_early", "off_late"]],
-    "MicrowaveBreadsticks": [["door_shut_too_early", "overreached"]],
-    "RelocateBowls": [["door_shut_too_early", "overreached"]],
-}
+def memory_errors(task: str) -> tuple[tuple[str, ...], ...]:
+    """The task's memory-error milestones (ReMemBench's MEMORY_ERRORS), in groups exclusive within a trial."""
+    from remembench.registry import task_class
+
+    return task_class(task).MEMORY_ERRORS
 
 
 def _task_of(name: str) -> str:
+    from remembench.registry import available_tasks
+
     base = name.split("-")[0]
-    if base not in MEMORY_ERRORS:
-        raise ValueError(f"no memory-error milestones known for task {name!r}; known: {sorted(MEMORY_ERRORS)}")
+    if base not in available_tasks():
+        raise ValueError(f"unknown task {name!r}; known: {available_tasks()}")
     return base
 
 
 def _flags(task: str) -> list[str]:
-    return [f for group in MEMORY_ERRORS[task] for f in group]
+    return [f for group in memory_errors(task) for f in group]
 
 
 def memory_failures_of_trials(task: str, per_trial: list[dict]) -> int:
@@ -71,7 +66,7 @@ def memory_failures_bound(task: str, milestones: dict[str, int], failed: int) ->
     missing = [f for f in _flags(task) if f not in milestones]
     if missing:
         raise ValueError(f"{task}: the milestone counts lack {missing}; they hold {sorted(milestones)}")
-    groups = [sum(milestones[f] for f in group) for group in MEMORY_ERRORS[task]]
+    groups = [sum(milestones[f] for f in group) for group in memory_errors(task)]
     bound = groups[0]
     if task == "CookMeatAndVegetable":  # a later burner error without a vegetable error: added on time
         bound += min(groups[1], milestones.get("add_on_time", groups[1]))
@@ -84,9 +79,13 @@ def cell_breakdown(cell: dict) -> dict:
     task = _task_of(cell["task"])
     trials, successes = int(cell["trials"]), int(cell["successes"])
     failed = trials - successes
-    exact = bool(cell.get("per_trial"))
-    memory = (memory_failures_of_trials(task, cell["per_trial"]) if exact
-              else memory_failures_bound(task, cell.get("milestones") or {}, failed))
+    exact = bool(cell.get("per_trial")) or cell.get("memory_failures") is not None
+    if cell.get("memory_failures") is not None:  # counted by the evaluator, trial by trial
+        memory = int(cell["memory_failures"])
+    elif exact:
+        memory = memory_failures_of_trials(task, cell["per_trial"])
+    else:
+        memory = memory_failures_bound(task, cell.get("milestones") or {}, failed)
     if not exact and not cell.get("milestones"):
         print(f"{cell['task']}: no milestones recorded; every failed trial is counted as memory's", file=sys.stderr)
     reached = cell.get("reached_decision")

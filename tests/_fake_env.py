@@ -46,7 +46,8 @@ class CueEnv(gym.Env):
         success = self.t == self.decide_at and np.sign(action[0]) == self.cue
         done = self.t >= self.decide_at
         # the next action is the cue-dependent choice: the evaluator's "reached decision"
-        info = {"success": bool(success), "memory_value": self.cue, "memory_needed": self.t == self.decide_at - 1}
+        info = {"success": bool(success), "memory_value": self.cue, "memory_needed": self.t == self.decide_at - 1,
+                "memory_error": bool(done and not success)}  # at the decision, the wrong sign
         return self._obs(), float(success), bool(done), False, info
 
 

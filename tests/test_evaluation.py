@@ -337,8 +337,13 @@ def test_tables_report_trial_counts():
     cats = category_table([res], {"FakeCue": "spatial"})
     assert cats["spatial"] == {"successes": 2, "trials": 2, "tasks": ["FakeCue"], "success": 1.0}
     md = markdown_table([{"policy": "p", **res.to_dict()}], cats)
-    assert "| p | FakeCue | 1.00 (2/2) | 2/2 | 2 |" in md  # both trials reached the decision step
+    assert "| p | FakeCue | 1.00 (2/2) | 2/2 | 0/0 | 2 |" in md  # both trials reached the decision step
     assert res.to_dict()["reached_decision"] == 2
+    # the memoryless policy fails where it guesses the sign wrong: each such failure is counted as memory's
+    blind = run_rollouts(PolicyAgent(CueMemoryPolicy(False), adapter), cfg(trials=6, num_envs=2), progress=False)
+    d = blind.to_dict()
+    assert 0 < d["successes"] < 6 and d["memory_failures"] == 6 - d["successes"]
+    assert f"| {d['memory_failures']}/{6 - d['successes']} | 6 |" in markdown_table([{"policy": "b", **d}])
 
 
 def test_invalid_rollout_config():

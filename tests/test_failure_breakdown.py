@@ -44,7 +44,10 @@ def test_counts_give_a_bound_that_follows_each_tasks_exclusive_flags():
     assert fb.cell_breakdown({**cook, "milestones": {}})["memory_failures"] == 15
     with pytest.raises(ValueError, match=r"lack \['off_late'\]"):
         fb.cell_breakdown({**cook, "milestones": {"off_early": 1}})
-    with pytest.raises(ValueError, match="no memory-error milestones known for task 'Stack'"):
+    # an evaluation that counted them itself is taken as counted
+    counted = {**fb.cell_breakdown(cook), "memory_failures": 7, "exact": True}
+    assert fb.cell_breakdown({**cook, "memory_failures": 7}) == counted
+    with pytest.raises(ValueError, match="unknown task 'Stack'"):
         fb.cell_breakdown({**cook, "task": "Stack"})
 
 

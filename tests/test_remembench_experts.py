@@ -37,6 +37,7 @@ def test_expert_solves_lite_task_on_a_few_seeds(task):
         reached = infos[-1]["milestones"]
         assert reached
         assert {k for k, v in reached.items() if v} == set(reached) - FAILURE_MILESTONES, (task, seed, reached)
+        assert not any(i["memory_error"] for i in infos)
         for before, after in zip(infos, infos[1:]):
             assert all(after["milestones"][k] for k, v in before["milestones"].items() if v)
     assert time.perf_counter() - t0 < 30  # lite expert episodes are short (target < 10 s on a quiet core)
@@ -44,8 +45,13 @@ def test_expert_solves_lite_task_on_a_few_seeds(task):
 
 def test_milestones_are_false_at_reset():
     for task in LITE_TASKS:
-        _, info = cached_env(task).reset(seed=5)
+        env = cached_env(task)
+        _, info = env.reset(seed=5)
         assert info["milestones"] and not any(info["milestones"].values()), (task, info["milestones"])
+        # the memory-error flags are some of the task's failure milestones, and none is reached yet
+        flags = [f for group in env.unwrapped.sim_env.MEMORY_ERRORS for f in group]
+        assert flags and set(flags) <= set(info["milestones"]) & FAILURE_MILESTONES, (task, flags)
+        assert info["memory_error"] is False
 
 
 @pytest.mark.parametrize("task", ["CookMeat", "WashAndReturnToContainer"])
@@ -76,11 +82,12 @@ def test_memoryless_expert_fails_when_its_guess_is_wrong():
             if term or trunc:
                 break
         assert expert.guessed
-        outcomes.append((expert.memory == info["params"]["saucer"], info["success"], info["milestones"]))
-    for right_guess, success, reached in outcomes:
-        assert right_guess == success
+        outcomes.append((expert.memory == info["params"]["saucer"], info["success"], info["milestones"],
+                         info["memory_error"]))
+    for right_guess, success, reached, memory_error in outcomes:
+        assert right_guess == success and memory_error == (not right_guess)
         assert reached["put_on_right_saucer"] == right_guess and reached["put_on_wrong_saucer"] == (not right_guess)
-    assert {g for g, _, _ in outcomes} == {True, False}  # the seeds cover both a right and a wrong guess
+    assert {g for g, *_ in outcomes} == {True, False}  # the seeds cover both a right and a wrong guess
 
 
 def test_make_expert_rejects_foreign_envs():

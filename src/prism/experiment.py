@@ -31,7 +31,7 @@ def _cell_row(policy: str, task: str, policy_dir, result: dict, seed: int, secon
     return {"policy": policy, "task": task, "seed": seed, "success": result["success"],
             "successes": result["successes"], "trials": result["trials"],
             "reached_decision": result.get("reached_decision"), "milestones": result.get("milestones", {}),
-            "checkpoint": str(policy_dir), "seconds_train": seconds_train, "seconds_eval": seconds_eval, **(extra or {})}
+            "memory_failures": result.get("memory_failures"), "checkpoint": str(policy_dir), "seconds_train": seconds_train, "seconds_eval": seconds_eval, **(extra or {})}
 
 
 CHECKPOINTS = ("final", "best-val")

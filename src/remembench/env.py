@@ -173,6 +173,7 @@ class RememEnv(gym.Env):
             "memory_class": e.memory_class_now(),
             "cue_window": bool(e.cue_window()), "decision_step": bool(e.decision_step()),
             "memory_needed": bool(e.memory_needed()), "milestones": dict(e.reached),
+            "memory_error": e.memory_error(),
             "privileged": e.privileged(), "params": copy.deepcopy(e.spec.params), "step": self._steps,
         }
 

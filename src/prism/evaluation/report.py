@@ -28,15 +28,19 @@ def category_table(results: Iterable[RolloutResult], categories: dict[str, str])
 
 
 def markdown_table(rows: list[dict], categories: dict[str, dict] | None = None) -> str:
-    """rows: {"policy", "task", "success", "successes", "trials"[, "reached_decision"]}.
+    """rows: {"policy", "task", "success", "successes", "trials"[, "reached_decision", "memory_failures"]}.
 
     "reached decision" counts trials that got to the task's memory-dependent choice: failures
-    before it are manipulation failures, failures after it are wrong or unfinished choices."""
-    lines = ["| policy | task | success | reached decision | trials |", "|---|---|---|---|---|"]
+    before it are manipulation failures, failures after it are wrong or unfinished choices.
+    "failed in memory" counts failed trials that made that choice wrongly (the task's memory-error
+    milestones: the wrong drawer, a timer early or late, ...)."""
+    lines = ["| policy | task | success | reached decision | failed in memory | trials |", "|---|---|---|---|---|---|"]
     for r in rows:
         s = "n/a" if math.isnan(r["success"]) else f"{r['success']:.2f} ({r['successes']}/{r['trials']})"
         d = f"{r['reached_decision']}/{r['trials']}" if "reached_decision" in r else "n/a"
-        lines.append(f"| {r.get('policy', '')} | {r['task']} | {s} | {d} | {r['trials']} |")
+        failed = r["trials"] - r["successes"]
+        m = f"{r['memory_failures']}/{failed}" if r.get("memory_failures") is not None else "n/a"
+        lines.append(f"| {r.get('policy', '')} | {r['task']} | {s} | {d} | {m} | {r['trials']} |")
     if any(r.get("milestones") for r in rows):
         lines += ["", milestone_table(rows).rstrip("\n")]
     if categories:

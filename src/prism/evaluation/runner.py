@@ -78,6 +78,9 @@ class TrialResult:
     # the task's progress milestones this trial reached (info["milestones"], latched by the env):
     # where a failure stopped, and whether its memory-dependent choice was right
     milestones: dict[str, bool] = field(default_factory=dict)
+    # the trial made its memory-dependent choice wrongly (info["memory_error"]: the wrong drawer, a timer
+    # early or late, ...); None where the env does not say
+    memory_error: bool | None = None
 
 
 @dataclass
@@ -104,9 +107,20 @@ class RolloutResult:
                 "successes": sum(t.success for t in done), "trials": len(done),
                 "failed_trials": len(self.trials) - len(done),
                 "reached_decision": sum(t.reached_decision for t in done),
-                "milestones": milestone_counts(done),
+                "milestones": milestone_counts(done), "memory_failures": memory_failures(done),
                 "seeds": [t.seed for t in self.trials], "per_trial": [asdict(t) for t in self.trials],
                 "gate_trace": self.gate_trace}
+
+
+def memory_failures(trials: list[TrialResult]) -> int | None:
+    """How many of ``trials`` failed after a memory error (None: the env reports none)."""
+    if all(t.memory_error is None for t in trials):
+        return None
+    return sum(1 for t in trials if not t.success and t.memory_error)
+
+
+def _flag(value) -> bool | None:
+    return None if value is None else bool(value)
 
 
 def milestone_counts(trials: list[TrialResult]) -> dict[str, int]:
@@ -279,6 +293,7 @@ def _run_wave(agent, pool: _Pool, wave: list[tuple[int, int]], cfg: RolloutConfi
     trials = [(TrialResult(seed, success[i] and errors[i] is None, steps[i], error=errors[i],
                            memory_value=plain_value((infos[i] or {}).get("memory_value")),
                            reached_decision=decided[i],
-                           milestones=dict((infos[i] or {}).get("milestones") or {})), frames[i])
+                           milestones=dict((infos[i] or {}).get("milestones") or {}),
+                           memory_error=_flag((infos[i] or {}).get("memory_error"))), frames[i])
               for i, (seed, _) in enumerate(wave)]
     return {"trials": trials, "gate_trace": gate_trace if isinstance(agent, PolicyAgent) else []}

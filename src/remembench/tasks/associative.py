@@ -84,6 +84,7 @@ class WashAndReturnToContainer(WashTaskEnv):
 
     TASK = "WashAndReturnToContainer"
     MEMORY_VARIABLE = "which_saucer"
+    MEMORY_ERRORS = (("put_on_wrong_saucer",),)
     HORIZONS = {"lite": 400, "full": 1200}
     DESCRIPTION = "Take the fruit from its saucer, wash it in the sink, put it back on the same saucer."
     SAUCER_XY = {"lite": ((0.56, 0.27), (0.56, -0.27)), "full": ((0.56, 0.27), (0.56, -0.27))}
@@ -157,6 +158,7 @@ class WashAndReturnToOriginalSpot(WashTaskEnv):
 
     TASK = "WashAndReturnToOriginalSpot"
     MEMORY_VARIABLE = "original_position"
+    MEMORY_ERRORS = (("put_down_wrong_spot",),)
     HORIZONS = {"lite": 400, "full": 1200}
     DESCRIPTION = "Wash the fruit in the sink and put it back exactly where it was."
     SPOTS = {"lite": ((0.50, 0.25), (0.68, 0.25), (0.50, -0.25), (0.68, -0.25)),

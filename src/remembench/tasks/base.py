@@ -56,6 +56,9 @@ class KitchenTaskEnv(ManipulationEnv):
     TASK: ClassVar[str] = ""
     CATEGORY: ClassVar[str] = ""
     MEMORY_VARIABLE: ClassVar[str] = ""
+    # milestones that mark the memory-dependent choice made wrongly (info["memory_error"]), in groups whose
+    # flags exclude each other within one trial (so counts of them bound how many trials erred)
+    MEMORY_ERRORS: ClassVar[tuple[tuple[str, ...], ...]] = ()
     HORIZONS: ClassVar[dict[str, int]] = {"lite": 400, "full": 1200}
     DESCRIPTION: ClassVar[str] = ""
     # Full variants start the base away from its work pose, so every full episode begins by
@@ -225,6 +228,12 @@ class KitchenTaskEnv(ManipulationEnv):
         was right ("..._right" / "..._wrong" flags) or its manipulation failed. Every flag is false
         at reset. Latched per step: ``set_state`` does not restore them."""
         return {}
+
+    def memory_error(self) -> bool:
+        """The episode has made its memory-dependent choice wrongly (a latched MEMORY_ERRORS milestone):
+        the wrong drawer, saucer or spot, a timer early or late, a door shut too early or a reach for
+        one more item. Analysis only, like the milestones."""
+        return any(self.reached.get(flag, False) for group in self.MEMORY_ERRORS for flag in group)
 
     def _update_milestones(self) -> None:
         for name, now in self.milestones().items():

@@ -44,6 +44,7 @@ def container_center(width: float) -> tuple[float, float]:
 class ObjectSetTaskEnv(KitchenTaskEnv):
     CATEGORY = "object-set"
     MEMORY_VARIABLE = "items_remaining"
+    MEMORY_ERRORS = (("door_shut_too_early", "overreached"),)  # as if none were left / one more
     COUNTS = {"lite": (1, 2), "full": (1, 2, 3)}
     ITEM_PREFIX = "item"
     SOURCE = SOURCE_XY  # centre of the source area (the cue: hover here and count)

@@ -18,6 +18,7 @@ class CookingTaskEnv(KitchenTaskEnv):
 
     CATEGORY = "prospective"
     MEMORY_VARIABLE = "elapsed_time_since_on"
+    MEMORY_ERRORS = (("off_early", "off_late"),)
     # durations (s) per variant and the tolerance on each side of the target
     DURATIONS = {"lite": (4.0, 5.5, 7.0), "full": (8.0, 14.0, 20.0)}
     TOLERANCE = {"lite": 0.75, "full": 3.0}
@@ -160,6 +161,8 @@ class CookMeatAndVegetable(CookingTaskEnv):
 
     TASK = "CookMeatAndVegetable"
     MEMORY_VARIABLE = "elapsed_times"
+    # the vegetable goes in early, on time or late, or the burner goes off first; then the burner's timing
+    MEMORY_ERRORS = (("add_early", "add_late", "off_before_adding"), ("off_early", "off_late"))
     HORIZONS = {"lite": 500, "full": 1400}
     DESCRIPTION = "Turn the burner on, add the vegetable after d1 seconds, turn the burner off d2 seconds later."
     # Lite's first delay leaves time to pick the vegetable (held over the pan by ~6.1 s), settle, and lower it

@@ -99,6 +99,7 @@ class RetrieveFruit(DrawerTaskEnv):
 
     TASK = "RetrieveFruit"
     MEMORY_VARIABLE = "fruit_drawer"
+    MEMORY_ERRORS = (("reopened_wrong",),)
     HORIZONS = {"lite": 420, "full": 1000}
     DESCRIPTION = "See which drawer holds the fruit, close all drawers, then fetch the fruit into the sink."
 
@@ -140,6 +141,7 @@ class RetrieveOil(DrawerTaskEnv):
 
     TASK = "RetrieveOil"
     MEMORY_VARIABLE = "bottle_drawer"
+    MEMORY_ERRORS = (("reopened_wrong",),)
     HORIZONS = {"lite": 400, "full": 1000}
     DESCRIPTION = "Note where each bottle is stored, close the drawers, then take out the named bottle."
     LIFT = 0.10  # the bottle counts as picked up when held this high above the counter, outside the drawers
