@@ -14,14 +14,16 @@ from prism.evaluation.compare import (CompareError, compare, figure, load_evalua
 from prism.evaluation.runner import RolloutConfig, RolloutResult, TrialResult
 
 
-def _write_eval(folder, task, outcomes, seed=0, milestones=None, errors=(), tasks=None):
+def _write_eval(folder, task, outcomes, seed=0, milestones=None, errors=(), tasks=None, memory=False):
     """An evaluation JSON through the evaluator's own writer: trial i of evaluation ``seed`` succeeds
-    where outcomes[i]; trials listed in ``errors`` crashed."""
+    where outcomes[i]; trials listed in ``errors`` crashed; ``memory``: each failure erred in memory
+    (else the trials do not say, as before the evaluator counted memory errors)."""
     results = []
     for name, outs in (tasks or {task: outcomes}).items():
         trials = [TrialResult(seed=s, success=bool(o) and i not in errors, steps=100,
                               error="crashed" if i in errors else None, reached_decision=bool(o),
-                              milestones={"first": bool(o), "second": False, **(milestones or {})})
+                              milestones={"first": bool(o), "second": False, **(milestones or {})},
+                              memory_error=(not o) if memory else None)
                   for i, (s, o) in enumerate(zip(RolloutConfig(task=name, trials=len(outs), seeds=(seed,)).trial_seeds(), outs))]
         results.append(RolloutResult(name, "lite", "policy", trials))
     folder.mkdir(parents=True, exist_ok=True)
@@ -61,7 +63,7 @@ def test_paired_difference_counts_discordant_trials_and_skips_crashes(tmp_path):
 
 
 def test_compare_table_and_cli(tmp_path, capsys):
-    first = _write_eval(tmp_path / "base", "CookMeat", [1, 0, 0, 0], milestones={"late": True})
+    first = _write_eval(tmp_path / "base", "CookMeat", [1, 0, 0, 0], milestones={"late": True}, memory=True)
     second = _write_eval(tmp_path / "new", "CookMeat", [1, 1, 1, 0])
     other_seed = _write_eval(tmp_path / "val", "CookMeat", [1, 1, 0, 0], seed=1)
     other_seed_new = _write_eval(tmp_path / "val_new", "CookMeat", [0, 1, 0, 0], seed=1)
@@ -70,6 +72,8 @@ def test_compare_table_and_cli(tmp_path, capsys):
                        f"val_new={other_seed_new}", "--json", str(out), "--note", "2-core test box"]) == 0
     printed = capsys.readouterr().out
     assert "| base | 0.25 (1/4) |" in printed and "| new | 0.75 (3/4) |" in printed
+    # failed in memory: counted by the evaluator, n/a for an evaluation that did not count them
+    assert "| 1/4 | 3/3 | 0 |" in printed and "| 3/4 | n/a | 0 |" in printed
     # each against the first on its own evaluation seeds: test with test, validation with validation
     assert "| new vs base | +0.50 | 4 | 0 | 2 | 0.500 |" in printed
     assert "| val_new vs val | -0.25 | 4 | 1 | 0 | 1.000 |" in printed

@@ -122,7 +122,8 @@ def _row(ev: Evaluation, task: str) -> dict:
     seeds = sorted({eval_seed_of(int(s)) for s in r.get("seeds", [])})
     return {"label": ev.label, "path": str(ev.path), "policy": ev.policy, "checkpoint": ev.checkpoint,
             "success": k / n if n else float("nan"), "successes": k, "trials": n, "interval95": [lo, hi],
-            "reached_decision": r.get("reached_decision"), "eval_seeds": seeds,
+            "reached_decision": r.get("reached_decision"), "memory_failures": r.get("memory_failures"),
+            "eval_seeds": seeds,
             "milestones": dict(r.get("milestones") or {})}
 
 
@@ -168,14 +169,17 @@ def markdown(result: dict) -> str:
     lines: list[str] = []
     for task, entry in result["tasks"].items():
         rows = entry["rows"]
-        lines += [f"### {task}", "", "| evaluation | success | 95% interval | reached decision | eval seeds |",
-                  "|---|---|---|---|---|"]
+        lines += [f"### {task}", "", "| evaluation | success | 95% interval | reached decision | failed in memory | "
+                                     "eval seeds |", "|---|---|---|---|---|---|"]
         for r in rows:
             lo, hi = r["interval95"]
             interval = "n/a" if math.isnan(lo) else f"{lo:.2f}-{hi:.2f}"
             reached = "n/a" if r["reached_decision"] is None else f"{r['reached_decision']}/{r['trials']}"
             seeds = " ".join(map(str, r["eval_seeds"])) or "n/a"
-            lines.append(f"| {r['label']} | {_rate(r['successes'], r['trials'])} | {interval} | {reached} | {seeds} |")
+            # older evaluations did not count them
+            memory = "n/a" if r["memory_failures"] is None else f"{r['memory_failures']}/{r['trials'] - r['successes']}"
+            lines.append(f"| {r['label']} | {_rate(r['successes'], r['trials'])} | {interval} | {reached} | {memory} | "
+                         f"{seeds} |")
         names: list[str] = []
         for r in rows:
             names += [m for m in r["milestones"] if m not in names]
