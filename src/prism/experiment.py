@@ -31,7 +31,8 @@ def _cell_row(policy: str, task: str, policy_dir, result: dict, seed: int, secon
     return {"policy": policy, "task": task, "seed": seed, "success": result["success"],
             "successes": result["successes"], "trials": result["trials"],
             "reached_decision": result.get("reached_decision"), "milestones": result.get("milestones", {}),
-            "memory_failures": result.get("memory_failures"), "checkpoint": str(policy_dir), "seconds_train": seconds_train, "seconds_eval": seconds_eval, **(extra or {})}
+            "memory_failures": result.get("memory_failures"), "checkpoint": str(policy_dir),
+            "seconds_train": seconds_train, "seconds_eval": seconds_eval, **(extra or {})}
 
 
 CHECKPOINTS = ("final", "best-val")
@@ -211,7 +212,8 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
                                          temporal_ensemble=temporal_ensemble, batched_inference=batched_inference)
                 extra["validation"] = {"seeds": list(select_on), "success": val["success"],
                                           "successes": val["successes"], "trials": val["trials"],
-                                          "reached_decision": val.get("reached_decision")}
+                                          "reached_decision": val.get("reached_decision"),
+                                          "memory_failures": val.get("memory_failures")}
             cells.append(_cell_row(policy, task, policy_dir, result, seed, seconds_train, seconds_eval, extra))
             print(f"{name}: success {result['success']:.2f} ({result['successes']}/{result['trials']})"
                   + (f", validation {extra['validation']['success']:.2f}" if select_on else ""))
@@ -376,7 +378,8 @@ def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: s
             "train_seeds": list(seeds), "eval_seeds": list(eval_seeds), "episodes": episodes, "trials": trials,
             "collect_perturb": perturb, "encoder_id": encoder_id, "camera_size": camera_size,
             "temporal_ensemble": temporal_ensemble, "checkpoint": checkpoint,
-            "inference": "batched" if batched_inference else "alone", "ensemble": ensemble, "ensembles": ensembles, "data_dir": str(data_dir), **(extra_results or {})}
+            "inference": "batched" if batched_inference else "alone", "ensemble": ensemble, "ensembles": ensembles,
+            "data_dir": str(data_dir), **(extra_results or {})}
     md = scaling_markdown(cells, checked.data.memory_stride, sweep)
     if ensembles:
         md += f"\nThe training seeds' policies acting as one ({ensemble} of their chunks):\n\n" + \
