@@ -45,6 +45,7 @@ def test_quickstart_smoke_end_to_end(tmp_path):
     assert set(result["policies"]) == {"prism", "prism-nomem"}
     for name, r in result["policies"].items():
         assert r["trials"] == 2 and 0.0 <= r["success"] <= 1.0
+        assert 0 <= r["memory_failures"] <= 2 - r["successes"]  # counted by the real env, trial by trial
         assert (out / "runs" / name / "policy" / "model.safetensors").exists()
         assert (out / "eval" / name / "eval.json").exists()
         # the evaluator renders at the size the demonstrations were collected at

@@ -105,7 +105,7 @@ def run_quickstart(cfg: QuickstartConfig) -> dict:
         timings[f"eval_{name}_s"] = seconds
         evals[name] = {"success": result["success"], "trials": result["trials"], "successes": result["successes"],
                        "reached_decision": result.get("reached_decision"), "milestones": result.get("milestones", {}),
-                       "checkpoint": str(policy_dir)}
+                       "memory_failures": result.get("memory_failures"), "checkpoint": str(policy_dir)}
         rows.append({"policy": name, **result})
         traces[name] = result.get("gate_trace", [])
     table = markdown_table(rows)
