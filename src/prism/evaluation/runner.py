@@ -113,8 +113,9 @@ class RolloutResult:
 
 
 def memory_failures(trials: list[TrialResult]) -> int | None:
-    """How many of ``trials`` failed after a memory error (None: the env reports none)."""
-    if all(t.memory_error is None for t in trials):
+    """How many of ``trials`` failed after a memory error (None: the env does not say for every trial, e.g. a
+    resumed evaluation whose journal was written before trials recorded it)."""
+    if any(t.memory_error is None for t in trials):
         return None
     return sum(1 for t in trials if not t.success and t.memory_error)
 
