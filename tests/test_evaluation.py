@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from prism.evaluation.agents import EnsembleAgent, PolicyAgent
-from prism.evaluation.runner import EVAL_SEED_BASE, RolloutConfig, eval_seed_of, run_rollouts
+from prism.evaluation.runner import EVAL_SEED_BASE, RolloutConfig, TrialResult, eval_seed_of, run_rollouts
 from prism.evaluation.report import category_table, markdown_table
 
 
@@ -344,6 +344,10 @@ def test_tables_report_trial_counts():
     d = blind.to_dict()
     assert 0 < d["successes"] < 6 and d["memory_failures"] == 6 - d["successes"]
     assert f"| {d['memory_failures']}/{6 - d['successes']} | 6 |" in markdown_table([{"policy": "b", **d}])
+    # a trial that does not say (a journal from before the field) leaves the count unknown, not short
+    from prism.evaluation.runner import memory_failures
+
+    assert memory_failures([*blind.trials, TrialResult(seed=1, success=False, steps=3)]) is None
 
 
 def test_invalid_rollout_config():
