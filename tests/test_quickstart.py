@@ -306,7 +306,7 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
 def test_a_saved_evaluation_matches_only_the_same_settings_and_weights():
     from prism.pipeline import _same_evaluation
 
-    now = {"checkpoint": "runs/a/policy", "task": "CookMeat", "trials": 20, "weights_sha256": "ab"}
+    now = {"checkpoint": "runs/a/policy", "task": "CookMeat", "trials": 20, "inference": "alone", "weights_sha256": "ab"}
     assert _same_evaluation(dict(now), now)
     assert not _same_evaluation(now | {"weights_sha256": "cd"}, now)  # retrained in place
     assert not _same_evaluation(now | {"trials": 10}, now)
@@ -315,10 +315,11 @@ def test_a_saved_evaluation_matches_only_the_same_settings_and_weights():
     legacy = {k: v for k, v in now.items() if k != "weights_sha256"}
     assert _same_evaluation(legacy, now) and not _same_evaluation(legacy | {"trials": 10}, now)
     # saved before the evaluator recorded how it ran the environments: it batched them (any num_envs)
-    alone, batched = now | {"inference": "alone"}, now | {"inference": "batched", "num_envs": 4}
-    assert _same_evaluation(dict(alone), alone) and _same_evaluation(dict(batched), batched)
-    assert not _same_evaluation(alone, batched) and not _same_evaluation(batched | {"num_envs": 2}, batched)
-    assert _same_evaluation(dict(now), batched) and not _same_evaluation(dict(now), alone)
+    batched = now | {"inference": "batched", "num_envs": 4}
+    assert _same_evaluation(dict(batched), batched)
+    assert not _same_evaluation(now, batched) and not _same_evaluation(batched | {"num_envs": 2}, batched)
+    old = {k: v for k, v in now.items() if k != "inference"}
+    assert _same_evaluation(old, batched) and not _same_evaluation(old, now)
 
 
 def test_grid_trains_and_evaluates_a_pixel_policy_at_its_camera_size(tmp_path):
