@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
 import sys
 import time
 
@@ -132,9 +131,8 @@ def main(argv: list[str] | None = None) -> dict:
                     "cpus": os.cpu_count(), "loadavg_start": os.getloadavg(), "python": sys.version.split()[0],
                     "torch": torch.__version__},
         "rows": rows,
-        "ratio_alone_over_batched": {str(n): statistics.fmean(
-            [r["seconds_per_call"] for r in rows if r["num_envs"] == n and not r["batched"]]) / statistics.fmean(
-            [r["seconds_per_call"] for r in rows if r["num_envs"] == n and r["batched"]]) for n in args.envs},
+        "ratio_alone_over_batched": {str(alone["num_envs"]): alone["seconds_per_call"] / batched["seconds_per_call"]
+                                     for alone, batched in zip(rows[::2], rows[1::2])},
     }
     if args.out:
         write_json(args.out, result)

@@ -242,7 +242,7 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
     if ensemble:
         settings["ensemble_reduce"] = ensemble_reduce
     settings["inference"] = "batched" if batched_inference else "alone"
-    if batched_inference:  # a batch's size changes its float arithmetic, so the trials
+    if batched_inference:  # a batch's size changes its float arithmetic, so the trials depend on it
         settings["num_envs"] = num_envs
     # the weights too: a policy retrained in place under the same path is another policy
     # (a missing folder: Checkpoint.load below says what is wrong)
@@ -254,11 +254,12 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
         if _same_evaluation(saved.get("settings"), settings):
             return saved["tasks"][task], 0.0
         before = saved.get("settings")
-        if isinstance(before, dict) and _saved_settings(before).get("inference") != settings["inference"]:
+        ran = _saved_settings(before).get("inference") if isinstance(before, dict) else None
+        if ran is not None and ran != settings["inference"]:
             # another evaluator's measurement of the same policy: kept beside, not overwritten
-            kept = result_file.with_name(f"eval.{_saved_settings(before)['inference']}.json")
+            kept = result_file.with_name(f"eval.{ran}.json")
             result_file.replace(kept)
-            print(f"{result_file} ran the environments {_INFERENCE_WORDS[_saved_settings(before)['inference']]}; "
+            print(f"{result_file} ran the environments {_INFERENCE_WORDS[ran]}; "
                   f"this evaluation runs them {_INFERENCE_WORDS[settings['inference']]}, so it runs again "
                   f"(the earlier one is kept as {kept.name})")
     ckpts = [Checkpoint.load(p) for p in policy_dirs]
