@@ -60,3 +60,33 @@ def bump_action(path: str | Path, demo: str = "demo_0", value: float = -1.0) -> 
     """Change one action in place (changes the dataset's content hash)."""
     with h5py.File(path, "r+") as f:
         f[f"data/{demo}/actions"][0, 0] = value
+
+
+def write_training_demos(path: str | Path, lengths=(14, 11, 9), image_size: int = 8, task: str | None = None,
+                         gripper_dims: int = 2, action_offset: float = 0.0, seed: int = 0) -> Path:
+    """A robomimic-layout file for training runs: 2 cameras, 2 proprio keys, actions that follow the
+    proprio. With ``task``, env_args name it and the camera size (as a ReMemBench collection does) and
+    every demo's instruction is "do <task>"; without, instructions alternate "put item 0/1 away"."""
+    path = Path(path)
+    rng = np.random.default_rng(seed)
+    kwargs = {"task": task, "camera_size": image_size} if task else {}
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_args"] = json.dumps({"env_name": task or "Tiny", "type": 1, "env_kwargs": kwargs})
+        data.attrs["total"] = int(sum(lengths))
+        for d, n in enumerate(lengths):
+            g = data.create_group(f"demo_{d}")
+            g.attrs["num_samples"] = n
+            g.attrs["model_file"] = "<mujoco/>"
+            g.attrs["ep_meta"] = json.dumps({"lang": f"do {task}" if task else f"put item {d % 2} away"})
+            pos = rng.normal(size=(n, 3)).astype(np.float32)
+            actions = np.concatenate([pos[:, :2], np.full((n, 1), d, np.float32)], 1) + action_offset
+            g.create_dataset("actions", data=actions)
+            g.create_dataset("states", data=np.zeros((n, 4)))
+            obs = g.create_group("obs")
+            obs.create_dataset("robot0_eef_pos", data=pos)
+            obs.create_dataset("robot0_gripper_qpos", data=rng.normal(size=(n, gripper_dims)).astype(np.float32))
+            for cam in CAMERAS:
+                obs.create_dataset(f"{cam}_image", data=rng.integers(0, 255, (n, image_size, image_size, 3),
+                                                                     dtype=np.uint8))
+    return path

@@ -69,6 +69,7 @@ def test_quickstart_smoke_end_to_end(tmp_path):
     assert ens_result["policy"] == "mixed-ensemble2" and ens_result["ensemble"] == members
     assert ens_result["ensemble_reduce"] == "median" and ens_result["tasks"]["CookMeat"]["trials"] == 1
     assert ens_result["camera_size"] == 128  # the demonstrations' size, recorded with the report
+    assert ens_result["inference"] == "alone" and "num_envs" not in ens_result
     assert main(["eval", members[0], str(tmp_path / "missing"), "--task", "CookMeat", "--json", str(ens)]) == 2
     assert not list(out.rglob("*.trials.jsonl")) and not list(out.rglob("trials.jsonl"))  # reports written: gone
     _interrupted_eval_resumes(members[0], tmp_path / "resumed.json")

@@ -32,6 +32,8 @@ from prism.run_config import AugmentConfig
 torch.set_num_threads(1)
 TESTS = Path(__file__).parent
 ROOT = TESTS.parent
+sys.path.insert(0, str(TESTS))
+from _features_helpers import write_training_demos  # noqa: E402
 
 
 # ---------------------------------------------------------------------- synthetic data ----
@@ -687,35 +689,9 @@ def test_throughput_benchmark_quick_writes_json(tmp_path):
     torch.set_num_threads(1)
 
 
-def _write_tiny_demos(path: Path, lengths=(14, 11, 9), image_size: int = 8) -> Path:
-    """A robomimic-layout file: 2 cameras, 2 proprio keys, actions that follow the proprio."""
-    import h5py
-
-    rng = np.random.default_rng(0)
-    with h5py.File(path, "w") as f:
-        data = f.create_group("data")
-        data.attrs["env_args"] = json.dumps({"env_name": "Tiny", "type": 1, "env_kwargs": {}})
-        data.attrs["total"] = int(sum(lengths))
-        for d, n in enumerate(lengths):
-            g = data.create_group(f"demo_{d}")
-            g.attrs["num_samples"] = n
-            g.attrs["model_file"] = "<mujoco/>"
-            g.attrs["ep_meta"] = json.dumps({"lang": f"put item {d % 2} away"})
-            pos = rng.normal(size=(n, 3)).astype(np.float32)
-            g.create_dataset("actions", data=np.concatenate([pos[:, :2], np.full((n, 1), d, np.float32)], 1))
-            g.create_dataset("states", data=np.zeros((n, 4)))
-            obs = g.create_group("obs")
-            obs.create_dataset("robot0_eef_pos", data=pos)
-            obs.create_dataset("robot0_gripper_qpos", data=rng.normal(size=(n, 2)).astype(np.float32))
-            for cam in ("robot0_agentview_center", "robot0_eye_in_hand"):
-                obs.create_dataset(f"{cam}_image", data=rng.integers(0, 255, (n, image_size, image_size, 3),
-                                                                     dtype=np.uint8))
-    return path
-
-
 def test_trains_on_a_tiny_hdf5_file_through_history_dataset(tmp_path):
     pytest.importorskip("prism.data.sampler")
-    demos = _write_tiny_demos(tmp_path / "demos.hdf5")
+    demos = write_training_demos(tmp_path / "demos.hdf5")
     cfg = RunConfig.from_dict({
         "name": "hdf5", "output_dir": str(tmp_path / "runs"),
         "model": {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32,
@@ -744,7 +720,7 @@ def test_trains_on_a_tiny_hdf5_file_through_history_dataset(tmp_path):
 
 
 def test_a_finished_run_run_again_leaves_its_folder_alone_and_restores_a_lost_policy(tmp_path, capsys):
-    demos = _write_tiny_demos(tmp_path / "demos.hdf5")
+    demos = write_training_demos(tmp_path / "demos.hdf5")
     cfg = RunConfig.from_dict({
         "name": "done", "output_dir": str(tmp_path / "runs"),
         "model": {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32, "memory_steps": 4},
@@ -780,7 +756,7 @@ def test_the_features_or_pixels_rule_names_both_fixes():
 def test_normalize_language_takes_the_training_instructions_statistics(tmp_path):
     from prism.data.sampler import HistoryDataset
 
-    demos = _write_tiny_demos(tmp_path / "demos.hdf5")
+    demos = write_training_demos(tmp_path / "demos.hdf5")
     cfg = RunConfig.from_dict({
         "name": "lang", "output_dir": str(tmp_path / "runs"),
         "model": {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32,

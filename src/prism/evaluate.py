@@ -305,9 +305,10 @@ def run(args: argparse.Namespace) -> int:
         results.append(evaluate_checkpoint(ckpts, cfg, args.device, temporal_ensemble=args.temporal_ensemble,
                                            ensemble_reduce=args.ensemble, journal=trial_journal(args.json, t),
                                            batched_inference=args.batched_inference))
-    extra = {"temporal_ensemble": args.temporal_ensemble, "camera_size": camera_size}
-    if args.batched_inference:
-        extra["batched_inference"] = True
+    # how the environments met the policy, as the grids record it: one batch makes outcomes depend on num_envs
+    extra = {"temporal_ensemble": args.temporal_ensemble, "camera_size": camera_size,
+             "inference": "batched" if args.batched_inference else "alone",
+             **({"num_envs": args.num_envs} if args.batched_inference else {})}
     if ensemble:
         extra |= {"ensemble": [str(c.path) for c in ckpts], "ensemble_reduce": args.ensemble}
     name = ensemble_name(ckpts) if ensemble else ckpts[0].policy.name

@@ -120,6 +120,9 @@ class DataConfig:
     ``max_demos`` demo keys (less the held-out ones)."""
 
     path: str = ""
+    # more demonstration files trained on together with data.path, read with the same settings: one
+    # policy for several tasks (each demo's instruction names its task). Same observation layout in all
+    extra_paths: tuple[str, ...] = ()
     dataset: str = DEFAULT_DATASET
     encoder_id: str | None = None
     memory_steps: int | None = None
@@ -155,6 +158,13 @@ class DataConfig:
 
     def __post_init__(self) -> None:
         _check(isinstance(self.path, str), f"data.path must be a string, got {self.path!r}")
+        _check(not self.extra_paths or bool(self.path),
+               f"data.extra_paths={list(self.extra_paths)} but data.path is empty: data.path is the first file")
+        repeated = sorted({p for p in (self.path, *self.extra_paths) if (self.path, *self.extra_paths).count(p) > 1})
+        _check(not repeated, f"data.extra_paths repeats {repeated}: give each demonstration file once")
+        _check(not (self.extra_paths and (self.val_demos or self.max_demos)),
+               "data.val_demos and data.max_demos choose demonstrations of one file and do not apply across "
+               "several yet: with data.extra_paths leave them unset")
         _check(isinstance(self.dataset, str) and ":" in self.dataset,
                f"data.dataset must be 'module:callable' (e.g. {DEFAULT_DATASET!r}), got {self.dataset!r}")
         for name in ("memory_steps", "chunk_size", "text_dim"):

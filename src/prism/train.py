@@ -74,9 +74,19 @@ def build_dataset(cfg: RunConfig, memory_steps: int, chunk_size: int, text_dim: 
         raise ConfigError(f"data.dataset {cfg.data.dataset!r} cannot be imported ({e}); give 'module:callable'") from e
     if not cfg.data.path:
         raise ConfigError("data.path is empty: set it to the demonstration file (e.g. data.path=data/demos.hdf5)")
-    if cfg.data.dataset.startswith("prism.") and not Path(cfg.data.path).exists():
-        raise FileNotFoundError(f"data.path {cfg.data.path!r} does not exist")
+    if cfg.data.dataset.startswith("prism."):
+        for name, path in data_paths(cfg).items():
+            if not Path(path).exists():
+                raise FileNotFoundError(f"{name} {path!r} does not exist")
     kwargs = cfg.data.dataset_kwargs(memory_steps, chunk_size, text_dim)
+    if cfg.data.extra_paths:  # one policy for several files (DataConfig refuses demos= with them)
+        from .data.multitask import MultiFileDataset
+
+        paths = [cfg.data.path, *cfg.data.extra_paths]
+        try:
+            return MultiFileDataset([factory(p, **kwargs) for p in paths], paths)
+        except ValueError as e:
+            raise ConfigError(str(e)) from e
     if demos is None:
         return factory(cfg.data.path, **kwargs)
     try:
@@ -86,6 +96,11 @@ def build_dataset(cfg: RunConfig, memory_steps: int, chunk_size: int, text_dim: 
             raise
         raise ConfigError(f"data.val_demos and data.max_demos need a dataset that reads a subset of demonstrations: "
                           f"{cfg.data.dataset} does not take demos=[...] ({e}); leave both unset") from e
+
+
+def data_paths(cfg: RunConfig) -> dict[str, str]:
+    """The demonstration files of a run, by the field that names them."""
+    return {"data.path": cfg.data.path, **{f"data.extra_paths[{i}]": p for i, p in enumerate(cfg.data.extra_paths)}}
 
 
 def demo_selection(cfg: RunConfig) -> tuple[list[str], list[str]]:
@@ -142,20 +157,39 @@ def training_data_info(cfg: RunConfig) -> dict[str, Any]:
     """What the evaluator must know about the training data: memory stride, task names and the camera
     image size the demonstrations were rendered at (the evaluator renders at the same size)."""
     info: dict[str, Any] = {"dataset": cfg.data.path, "memory_stride": cfg.data.memory_stride, "tasks": []}
-    path = Path(cfg.data.path)
-    if path.is_file() and path.suffix in (".hdf5", ".h5"):
-        from .data.hdf5 import DemoFile
-
-        try:
-            with DemoFile(path) as f:
-                env_kwargs = f.env_args.get("env_kwargs") or {}
-                task = env_kwargs.get("task")
-                info["tasks"] = [str(task)] if task else []
-                if env_kwargs.get("render", True) and env_kwargs.get("camera_size"):
-                    info["camera_size"] = int(env_kwargs["camera_size"])
-        except Exception:  # a foreign file without env_args: no task restriction recorded
-            pass
+    if cfg.data.extra_paths:
+        info["datasets"] = [cfg.data.path, *cfg.data.extra_paths]
+    tasks, sizes = [], {}
+    for path in map(Path, info.get("datasets", [cfg.data.path])):
+        task, size = _recorded_task(path)
+        if task is None:  # a file that does not say its task: no task restriction recorded
+            return info
+        tasks += [task] if task not in tasks else []
+        if size:
+            sizes[str(path)] = size
+    if len(set(sizes.values())) > 1:
+        raise ConfigError(f"the demonstration files were rendered at different camera sizes {sizes}; the evaluator "
+                          "renders at one: collect them alike (remembench collect --camera-size)")
+    info["tasks"] = tasks
+    if sizes:
+        info["camera_size"] = next(iter(sizes.values()))
     return info
+
+
+def _recorded_task(path: Path) -> tuple[str | None, int | None]:
+    """(task name, camera image side) a ReMemBench demonstration file records, (None, None) otherwise."""
+    if not (path.is_file() and path.suffix in (".hdf5", ".h5")):
+        return None, None
+    from .data.hdf5 import DemoFile
+
+    try:
+        with DemoFile(path) as f:
+            env_kwargs = f.env_args.get("env_kwargs") or {}
+    except Exception:  # a foreign file without env_args
+        return None, None
+    task = env_kwargs.get("task")
+    size = env_kwargs.get("camera_size") if env_kwargs.get("render", True) else None
+    return (str(task) if task else None), (int(size) if size else None)
 
 
 def _batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:

@@ -397,12 +397,16 @@ class HistoryDataset(Dataset):
     def stats(self) -> dict[str, dict]:
         """Normalisation statistics over every control step of the dataset (computed once)."""
         if self._stats is None:
-            arrays = {"observation.state": self._state} if self.state_dim else {}
-            arrays["action"] = self._actions
-            # one sample per demo: the instruction it was recorded with
-            arrays["task"] = self._task_embeddings.numpy()[self._demo_task]
-            self._stats = compute_stats(arrays)
+            self._stats = compute_stats(self.stat_arrays())
         return self._stats
+
+    def stat_arrays(self) -> dict[str, np.ndarray]:
+        """The arrays :attr:`stats` summarises: every control step's proprio state and action, and
+        one instruction embedding per demo (a multi-file dataset pools them before summarising)."""
+        arrays = {"observation.state": self._state} if self.state_dim else {}
+        arrays["action"] = self._actions
+        arrays["task"] = self._task_embeddings.numpy()[self._demo_task]  # the instruction each demo was recorded with
+        return arrays
 
     def save_stats(self, path: str | Path) -> Path:
         return save_stats(self.stats, path)

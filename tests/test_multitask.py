@@ -1,0 +1,100 @@
+"""One policy trained on several demonstration files (data.extra_paths): one per task."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import prism
+from prism.config import ConfigError
+from prism.data.multitask import MultiFileDataset
+from prism.data.sampler import HistoryDataset
+from prism.run_config import RunConfig
+from prism.train import Trainer, train
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _features_helpers import write_training_demos  # noqa: E402
+
+
+def _config(tmp_path: Path, path: Path, extra: list[Path], **data) -> RunConfig:
+    return RunConfig.from_dict({
+        "name": "multi", "output_dir": str(tmp_path / "runs"),
+        "model": {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2, "head_hidden": 32,
+                  "memory_steps": 4, "normalize_language": True},
+        "data": {"path": str(path), "extra_paths": [str(p) for p in extra], "encoder_id": "patch4",
+                 "chunk_size": 3, "text_dim": 32, "text_encoder": "hash", **data},
+        "train": {"max_steps": 2, "batch_size": 4, "warmup_steps": 1, "checkpoint_every": 2, "progress": False,
+                  "tensorboard": False, "device": "cpu"}})
+
+
+def _history(path: Path) -> HistoryDataset:
+    return HistoryDataset(path, encoder_id="patch4", memory_steps=4, chunk_size=3, text_dim=32, text_encoder="hash")
+
+
+def test_one_policy_learns_every_file_and_may_be_evaluated_on_each_task(tmp_path):
+    from prism.evaluate import Checkpoint, EvaluationError
+
+    a = write_training_demos(tmp_path / "a.hdf5", (9, 7), task="TaskA")
+    b = write_training_demos(tmp_path / "b.hdf5", (6, 8, 5), task="TaskB", action_offset=3.0, seed=1)
+    policy_dir = train(_config(tmp_path, a, [b]))
+    info = json.loads((policy_dir / "training_data.json").read_text())
+    assert info["tasks"] == ["TaskA", "TaskB"] and info["datasets"] == [str(a), str(b)]
+    assert info["camera_size"] == 8
+    # normalisation over both files' steps (and instructions), as one file holding all of them
+    one, two = _history(a), _history(b)
+    pooled = np.concatenate([one.stat_arrays()["action"], two.stat_arrays()["action"]])
+    policy = prism.load_policy(policy_dir)
+    assert np.allclose(policy.normalizer.action_mean.numpy(), pooled.mean(0), atol=1e-5)
+    tasks = np.concatenate([one.stat_arrays()["task"], two.stat_arrays()["task"]])
+    assert len(tasks) == 5 and np.allclose(policy.normalizer.task_mean.numpy(), tasks.mean(0), atol=1e-5)
+    ckpt = Checkpoint.load(policy_dir)
+    ckpt.check_task("TaskA")
+    ckpt.check_task("TaskB")
+    with pytest.raises(EvaluationError, match=r"trained on \['TaskA', 'TaskB'\], not on 'TaskC'"):
+        ckpt.check_task("TaskC")
+
+
+def test_windows_run_through_the_files_in_order(tmp_path):
+    a = write_training_demos(tmp_path / "a.hdf5", (9, 7), task="TaskA")
+    b = write_training_demos(tmp_path / "b.hdf5", (6, 8, 5), task="TaskB", seed=1)
+    one, two = _history(a), _history(b)
+    both = MultiFileDataset([one, two], [a, b])
+    assert len(both) == len(one) + len(two) == 16 + 19
+    assert both.windows_per_file() == {str(a): 16, str(b): 19}
+    assert both.window(0) == (str(a), "demo_0", 0)
+    assert both.window(len(one)) == (str(b), "demo_0", 0)
+    assert both.window(-1) == (str(b), *two.window(-1))
+    with pytest.raises(IndexError):
+        both.window(len(both))
+    item = both[len(one) + 3]
+    assert np.allclose(item["action"].numpy(), two[3]["action"].numpy())
+    assert not np.allclose(both[0]["task"].numpy(), item["task"].numpy())  # the instruction tells them apart
+
+
+def test_files_that_a_policy_cannot_read_alike_are_refused_before_training(tmp_path):
+    a = write_training_demos(tmp_path / "a.hdf5", (9, 7), task="TaskA")
+    wider = write_training_demos(tmp_path / "wider.hdf5", (9, 7), task="TaskB", gripper_dims=3)
+    with pytest.raises(ConfigError, match=r"wider\.hdf5 has another observation layout.*state_dim: 5 in .*6 in"):
+        Trainer(_config(tmp_path, a, [wider]))
+    larger = write_training_demos(tmp_path / "larger.hdf5", (9, 7), image_size=16, task="TaskC")
+    with pytest.raises(ConfigError, match="different camera sizes"):
+        Trainer(_config(tmp_path, a, [larger]))
+    with pytest.raises(FileNotFoundError, match=r"data.extra_paths\[1\] '.*missing.hdf5' does not exist"):
+        Trainer(_config(tmp_path, a, [wider, tmp_path / "missing.hdf5"]))
+    assert not (tmp_path / "runs").exists()
+
+
+def test_extra_paths_are_checked_where_the_config_is_built(tmp_path):
+    a = tmp_path / "a.hdf5"
+    cfg = RunConfig.from_dict({"data": {"path": "a.hdf5"}}).with_overrides(["data.extra_paths=[b.hdf5, c.hdf5]"])
+    assert cfg.data.extra_paths == ("b.hdf5", "c.hdf5")
+    with pytest.raises(ConfigError, match=r"repeats \['a.hdf5'\]"):
+        RunConfig.from_dict({"data": {"path": "a.hdf5", "extra_paths": ["b.hdf5", "a.hdf5"]}})
+    with pytest.raises(ConfigError, match="data.path is empty"):
+        RunConfig.from_dict({"data": {"extra_paths": ["b.hdf5"]}})
+    with pytest.raises(ConfigError, match="do not apply across several yet"):
+        _config(tmp_path, a, [tmp_path / "b.hdf5"], val_demos=1)
