@@ -8,7 +8,11 @@ arm turns the knob off at a different time); one that ignores it predicts the sa
 
 For each demo and each wrong duration it reports, over the demo's steps, the L1 error of the
 predicted first actions against the demonstrated ones with the true and with the wrong
-instruction, and how far the two predictions are apart (mean and largest per-step shift).
+instruction, and how far the two predictions are apart (mean and largest per-step shift). It also
+reports how far apart the file's distinct instructions sit as the policy reads them (after its
+``normalize_language`` standardisation, when it has one): the mean distance between two of them
+against the mean length of one. Statistics pooled over other tasks' instructions can crowd one
+task's sentences together (``data.extra_paths``).
 
     python benchmarks/probe_instruction.py DATA.hdf5 --checkpoints RUN_A/policy RUN_B/policy \
         --json benchmarks/results/probe_instruction_cookmeat.json
@@ -34,6 +38,19 @@ def _predict(policy, item: dict, task: torch.Tensor) -> torch.Tensor:
     batch = {k: (v[None] if isinstance(v, torch.Tensor) else v) for k, v in item.items()}
     batch["task"] = task[None]
     return policy.predict_action_chunk(batch)[0, :, 0]  # (T, Da): the action each step executes first
+
+
+def instruction_spread(embeddings: np.ndarray, mean: np.ndarray | None = None, std: np.ndarray | None = None) -> dict:
+    """Mean pairwise distance between instruction embeddings (n, D), standardised by ``mean``/``std``
+    when given, and their mean norm: how far apart the policy sees them."""
+    z = np.asarray(embeddings, np.float64)
+    if mean is not None:
+        z = (z - mean) / std
+    n = len(z)
+    if n < 2:
+        raise ValueError(f"instruction spread needs two distinct instructions or more, got {n}")
+    dist = np.linalg.norm(z[:, None] - z[None], axis=-1)[np.triu_indices(n, 1)]
+    return {"instructions": n, "mean_distance": float(dist.mean()), "mean_norm": float(np.linalg.norm(z, axis=1).mean())}
 
 
 def probe(dataset: Path, checkpoint: Path, durations: list[float], window: int) -> dict:
@@ -73,8 +90,14 @@ def probe(dataset: Path, checkpoint: Path, durations: list[float], window: int) 
                          "max_step_shift": float((cf - own)[real].abs().mean(-1).max())})
     mean = {k: float(np.mean([r[k] for r in rows])) for k in ("l1_true_instruction", "l1_wrong_instruction",
                                                                "prediction_shift", "max_step_shift")}
+    distinct = sorted({m["instruction"] for m in meta.values()})
+    norm = policy.normalizer
+    standardised = bool(policy.config.normalize_language)
+    spread = instruction_spread(encode_instructions(distinct, dim=policy.config.text_dim, encoder=encoder).numpy(),
+                                *((norm.task_mean.numpy(), norm.task_std.numpy()) if standardised else ()))
     return {"checkpoint": str(checkpoint), "policy": policy.name, "text_encoder": ck.adapter.text_encoder,
-            "demos": len(first), "pairs": len(rows), **mean, "rows": rows}
+            "demos": len(first), "pairs": len(rows), **mean, "instruction_spread": spread,
+            "language_standardised": standardised, "rows": rows}
 
 
 def main() -> None:
@@ -94,7 +117,8 @@ def main() -> None:
         print(f"{r['policy']:<12s} {r['text_encoder']:<13s} L1 true instruction {r['l1_true_instruction']:.4f}, "
               f"wrong duration {r['l1_wrong_instruction']:.4f}, prediction shift {r['prediction_shift']:.4f} "
               f"(largest per step {r['max_step_shift']:.4f}) "
-              f"({r['pairs']} pairs)")
+              f"({r['pairs']} pairs); instructions {r['instruction_spread']['mean_distance']:.2f} apart, "
+              f"{r['instruction_spread']['mean_norm']:.2f} long")
     write_json(args.json, {"probe": "instruction_duration", "dataset": str(args.dataset), "results": results})
     print(f"wrote {args.json}")
 

@@ -12,6 +12,7 @@ _load = load_benchmark
 
 probe = _load("probe_onset")
 timing = _load("timing_by_duration")
+instruction_probe = _load("probe_instruction")
 
 
 def test_transitions_find_each_hold_and_its_onset():
@@ -49,3 +50,13 @@ def test_trial_outcomes_come_from_the_milestones():
     assert timing.outcome({**on, "burner_off": False}, "off", "burner_off") == "never"
     assert timing.outcome({"burner_on": False}, "off", "burner_off") == "never_on"
     assert timing.outcome({**on, "veg_added": True, "add_early": True, "off_late": True}, "add", "veg_added") == "early"
+
+
+def test_instruction_spread_measures_distances_as_the_policy_standardises_them():
+    e = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]])
+    raw = instruction_probe.instruction_spread(e)
+    assert raw["instructions"] == 3 and raw["mean_distance"] == np.mean([3.0, 4.0, 5.0])
+    assert raw["mean_norm"] == np.mean([0.0, 3.0, 4.0])
+    # statistics with a wide spread in a dimension (other tasks' instructions) crowd these together
+    wide = instruction_probe.instruction_spread(e, mean=np.zeros(2), std=np.array([3.0, 4.0]))
+    assert wide["mean_distance"] == np.mean([1.0, 1.0, np.sqrt(2.0)])
