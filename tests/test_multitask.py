@@ -88,13 +88,23 @@ def test_files_that_a_policy_cannot_read_alike_are_refused_before_training(tmp_p
     assert not (tmp_path / "runs").exists()
 
 
-def test_extra_paths_are_checked_where_the_config_is_built(tmp_path):
-    a = tmp_path / "a.hdf5"
+def test_extra_paths_are_checked_where_the_config_is_built():
     cfg = RunConfig.from_dict({"data": {"path": "a.hdf5"}}).with_overrides(["data.extra_paths=[b.hdf5, c.hdf5]"])
     assert cfg.data.extra_paths == ("b.hdf5", "c.hdf5")
     with pytest.raises(ConfigError, match=r"repeats \['a.hdf5'\]"):
         RunConfig.from_dict({"data": {"path": "a.hdf5", "extra_paths": ["b.hdf5", "a.hdf5"]}})
     with pytest.raises(ConfigError, match="data.path is empty"):
         RunConfig.from_dict({"data": {"extra_paths": ["b.hdf5"]}})
-    with pytest.raises(ConfigError, match="do not apply across several yet"):
-        _config(tmp_path, a, [tmp_path / "b.hdf5"], val_demos=1)
+
+
+def test_demonstration_counts_and_held_out_demos_apply_to_each_file(tmp_path):
+    a = write_training_demos(tmp_path / "a.hdf5", (9, 7, 8, 6), task="TaskA")
+    b = write_training_demos(tmp_path / "b.hdf5", (6, 8, 5), task="TaskB", seed=1)
+    trainer = Trainer(_config(tmp_path, a, [b], max_demos=3, val_demos=1))
+    # the first 3 demos of each file, the middle one of them held out (held_out_demos spreads them)
+    assert [d.demo_keys for d in trainer.dataset.datasets] == [["demo_0", "demo_2"], ["demo_0", "demo_2"]]
+    assert [d.demo_keys for d in trainer.val_dataset.datasets] == [["demo_1"], ["demo_1"]]
+    assert trainer.val_demos == [f"{a}:demo_1", f"{b}:demo_1"]
+    assert trainer.training_data["demos"] == 3 and trainer.training_data["validation_demos"] == trainer.val_demos
+    with pytest.raises(ConfigError, match=r"data.max_demos=4 but .*b\.hdf5 holds 3"):
+        Trainer(_config(tmp_path, a, [b], max_demos=4))

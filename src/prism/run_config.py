@@ -117,7 +117,7 @@ class DataConfig:
     history sampler. ``memory_steps`` / ``chunk_size`` / ``text_dim`` None: follow the model.
     With ``val_demos`` > 0 it is called twice instead, with ``demos=[demo keys]`` (the training and
     the held-out demos of the HDF5 file at ``path``); with ``max_demos`` set, with the first
-    ``max_demos`` demo keys (less the held-out ones)."""
+    ``max_demos`` demo keys (less the held-out ones); with ``extra_paths``, of each file alike."""
 
     path: str = ""
     # more demonstration files trained on together with data.path, read with the same settings: one
@@ -162,9 +162,6 @@ class DataConfig:
                f"data.extra_paths={list(self.extra_paths)} but data.path is empty: data.path is the first file")
         repeated = sorted({p for p in (self.path, *self.extra_paths) if (self.path, *self.extra_paths).count(p) > 1})
         _check(not repeated, f"data.extra_paths repeats {repeated}: give each demonstration file once")
-        _check(not (self.extra_paths and (self.val_demos or self.max_demos)),
-               "data.val_demos and data.max_demos choose demonstrations of one file and do not apply across "
-               "several yet: with data.extra_paths leave them unset")
         _check(isinstance(self.dataset, str) and ":" in self.dataset,
                f"data.dataset must be 'module:callable' (e.g. {DEFAULT_DATASET!r}), got {self.dataset!r}")
         for name in ("memory_steps", "chunk_size", "text_dim"):

@@ -64,9 +64,10 @@ DATA_LAYOUT_KEYS = ("state_dim", "action_dim", "cameras", "tokens_per_camera", "
 
 # ---------------------------------------------------------------------- data --------------
 def build_dataset(cfg: RunConfig, memory_steps: int, chunk_size: int, text_dim: int,
-                  demos: list[str] | None = None):
+                  demos: list[str] | list[list[str]] | None = None):
     """Call ``data.dataset`` ('module:callable') with the data section's arguments (and ``demos``,
-    the demo keys to read, when a validation split asks for it)."""
+    the demo keys to read, when a validation split asks for it: with ``data.extra_paths``, one list
+    per file, in :func:`data_paths` order)."""
     module_name, _, attr = cfg.data.dataset.partition(":")
     try:
         factory = getattr(importlib.import_module(module_name), attr)
@@ -79,18 +80,23 @@ def build_dataset(cfg: RunConfig, memory_steps: int, chunk_size: int, text_dim: 
             if not Path(path).exists():
                 raise FileNotFoundError(f"{name} {path!r} does not exist")
     kwargs = cfg.data.dataset_kwargs(memory_steps, chunk_size, text_dim)
-    if cfg.data.extra_paths:  # one policy for several files (DataConfig refuses demos= with them)
-        from .data.multitask import MultiFileDataset
+    if not cfg.data.extra_paths:
+        return _call_dataset(cfg, factory, cfg.data.path, kwargs, demos)
+    from .data.multitask import MultiFileDataset  # one policy for several files
 
-        paths = [cfg.data.path, *cfg.data.extra_paths]
-        try:
-            return MultiFileDataset([factory(p, **kwargs) for p in paths], paths)
-        except ValueError as e:
-            raise ConfigError(str(e)) from e
-    if demos is None:
-        return factory(cfg.data.path, **kwargs)
+    paths = list(data_paths(cfg).values())
+    per_file = demos if demos is not None else [None] * len(paths)
     try:
-        return factory(cfg.data.path, **kwargs, demos=demos)
+        return MultiFileDataset([_call_dataset(cfg, factory, p, kwargs, d) for p, d in zip(paths, per_file)], paths)
+    except ValueError as e:
+        raise ConfigError(str(e)) from e
+
+
+def _call_dataset(cfg: RunConfig, factory, path: str, kwargs: dict, demos: list[str] | None):
+    if demos is None:
+        return factory(path, **kwargs)
+    try:
+        return factory(path, **kwargs, demos=demos)
     except TypeError as e:
         if "demos" not in str(e):
             raise
@@ -103,27 +109,29 @@ def data_paths(cfg: RunConfig) -> dict[str, str]:
     return {"data.path": cfg.data.path, **{f"data.extra_paths[{i}]": p for i, p in enumerate(cfg.data.extra_paths)}}
 
 
-def demo_selection(cfg: RunConfig) -> tuple[list[str], list[str]]:
-    """(training demo keys, held-out demo keys) of ``data.path``: its first ``data.max_demos``
+def demo_selection(cfg: RunConfig, path: str | None = None) -> tuple[list[str], list[str]]:
+    """(training demo keys, held-out demo keys) of ``path`` (default ``data.path``; with
+    ``data.extra_paths`` each file is chosen from alike): its first ``data.max_demos``
     demonstrations (all when None), ``data.val_demos`` of them held out."""
+    path = cfg.data.path if path is None else path
     asked = [f"data.max_demos={cfg.data.max_demos}"] if cfg.data.max_demos else []
     asked += [f"data.val_demos={cfg.data.val_demos}"] if cfg.data.val_demos else []
     try:
-        with open_demo_file(cfg.data.path) as f:
+        with open_demo_file(path) as f:
             keys = list(f.demo_keys)
     except (OSError, ValueError, KeyError) as e:
-        raise ConfigError(f"{' and '.join(asked)} choose demonstrations of data.path, "
-                          f"but {cfg.data.path!r} cannot be read as a demonstration file ({e})") from e
+        raise ConfigError(f"{' and '.join(asked)} choose demonstrations of each data file, "
+                          f"but {path!r} cannot be read as a demonstration file ({e})") from e
     if cfg.data.max_demos is not None:
         if cfg.data.max_demos > len(keys):
-            raise ConfigError(f"data.max_demos={cfg.data.max_demos} but {cfg.data.path} holds {len(keys)} "
+            raise ConfigError(f"data.max_demos={cfg.data.max_demos} but {path} holds {len(keys)} "
                               "demonstrations: collect more (remembench collect --episodes N extends the file) "
                               "or lower data.max_demos")
         keys = keys[:cfg.data.max_demos]
     try:
         held = held_out_demos(keys, cfg.data.val_demos) if cfg.data.val_demos else []
     except ValueError as e:
-        raise ConfigError(f"{cfg.data.path}: {e}") from e
+        raise ConfigError(f"{path}: {e}") from e
     chosen = set(held)
     return [k for k in keys if k not in chosen], held
 
@@ -322,12 +330,20 @@ class Trainer:
             raise ConfigError("data.val_demos and data.max_demos choose demonstrations of data.path, but this run "
                               "was given a built dataset; choose them yourself or leave both unset")
         if cfg.data.val_demos or cfg.data.max_demos:
-            if not Path(cfg.data.path).is_file():
-                raise FileNotFoundError(f"data.path {cfg.data.path!r} does not exist")
-            train_demos, self.val_demos = demo_selection(cfg)
+            paths = data_paths(cfg)
+            for name, path in paths.items():
+                if not Path(path).is_file():
+                    raise FileNotFoundError(f"{name} {path!r} does not exist")
+            picks = [demo_selection(cfg, path) for path in paths.values()]
+            train_demos, held = [t for t, _ in picks], [h for _, h in picks]
+            if not cfg.data.extra_paths:
+                train_demos, held = train_demos[0], held[0]
+                self.val_demos = list(held)
+            else:  # demo keys repeat across files: name each held-out demo with its file
+                self.val_demos = [f"{path}:{k}" for path, (_, h) in zip(paths.values(), picks) for k in h]
             self.dataset = build_dataset(cfg, self.window, chunk, text_dim, demos=train_demos)
             if self.val_demos:
-                self.val_dataset = build_dataset(cfg, self.window, chunk, text_dim, demos=self.val_demos)
+                self.val_dataset = build_dataset(cfg, self.window, chunk, text_dim, demos=held)
         else:
             self.dataset = dataset if dataset is not None else build_dataset(cfg, self.window, chunk, text_dim)
         layout = data_layout(self.dataset, chunk, text_dim)
@@ -342,7 +358,7 @@ class Trainer:
         self.adapter = observation_adapter_settings(self.dataset)
         self.training_data = training_data_info(cfg)
         if cfg.data.max_demos:
-            self.training_data["demos"] = cfg.data.max_demos  # the first N of data.path (demo_selection checked)
+            self.training_data["demos"] = cfg.data.max_demos  # the first N of each file (demo_selection checked)
         if self.val_demos:
             self.training_data["validation_demos"] = list(self.val_demos)
             if len(self.val_dataset) < self.dist.world_size:
@@ -715,7 +731,8 @@ class Trainer:
             (tmp / "observation_adapter.json").write_text(json.dumps(self.adapter, indent=2, sort_keys=True))
         (tmp / TRAINING_DATA_FILE).write_text(json.dumps(self.training_data, indent=2, sort_keys=True))
         if validation is not None:
-            record = {**validation, "held_out_demos": list(self.val_demos), "dataset": self.cfg.data.path}
+            record = {**validation, "held_out_demos": list(self.val_demos), "dataset": self.cfg.data.path,
+                      **({"datasets": list(data_paths(self.cfg).values())} if self.cfg.data.extra_paths else {})}
             (tmp / VALIDATION_FILE).write_text(json.dumps(record, indent=2, sort_keys=True))
         if policy_dir.exists():
             shutil.rmtree(policy_dir)
