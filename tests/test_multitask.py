@@ -88,6 +88,16 @@ def test_files_that_a_policy_cannot_read_alike_are_refused_before_training(tmp_p
     assert not (tmp_path / "runs").exists()
 
 
+def test_a_file_that_names_no_task_lifts_the_task_restriction_but_keeps_the_camera_size(tmp_path):
+    from prism.train import training_data_info
+
+    a = write_training_demos(tmp_path / "a.hdf5", (9, 7), task="TaskA")
+    foreign = write_training_demos(tmp_path / "foreign.hdf5", (6, 8))  # env_args without a task or camera size
+    info = training_data_info(_config(tmp_path, a, [foreign]))
+    assert info["tasks"] == [] and info["camera_size"] == 8
+    assert training_data_info(_config(tmp_path, a, []))["tasks"] == ["TaskA"]
+
+
 def test_extra_paths_are_checked_where_the_config_is_built():
     cfg = RunConfig.from_dict({"data": {"path": "a.hdf5"}}).with_overrides(["data.extra_paths=[b.hdf5, c.hdf5]"])
     assert cfg.data.extra_paths == ("b.hdf5", "c.hdf5")

@@ -170,15 +170,14 @@ def training_data_info(cfg: RunConfig) -> dict[str, Any]:
     tasks, sizes = [], {}
     for path in map(Path, info.get("datasets", [cfg.data.path])):
         task, size = _recorded_task(path)
-        if task is None:  # a file that does not say its task: no task restriction recorded
-            return info
-        tasks += [task] if task not in tasks else []
+        tasks.append(task)
         if size:
             sizes[str(path)] = size
     if len(set(sizes.values())) > 1:
         raise ConfigError(f"the demonstration files were rendered at different camera sizes {sizes}; the evaluator "
                           "renders at one: collect them alike (remembench collect --camera-size)")
-    info["tasks"] = tasks
+    if None not in tasks:  # a file that does not say its task: no task restriction recorded
+        info["tasks"] = list(dict.fromkeys(tasks))
     if sizes:
         info["camera_size"] = next(iter(sizes.values()))
     return info
