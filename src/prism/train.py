@@ -86,9 +86,10 @@ def build_dataset(cfg: RunConfig, memory_steps: int, chunk_size: int, text_dim: 
 
     paths = list(data_paths(cfg).values())
     per_file = demos if demos is not None else [None] * len(paths)
+    datasets = [_call_dataset(cfg, factory, p, kwargs, d) for p, d in zip(paths, per_file)]  # errors as for one file
     try:
-        return MultiFileDataset([_call_dataset(cfg, factory, p, kwargs, d) for p, d in zip(paths, per_file)], paths)
-    except ValueError as e:
+        return MultiFileDataset(datasets, paths)
+    except ValueError as e:  # the files disagree: a configuration the run cannot train
         raise ConfigError(str(e)) from e
 
 
@@ -165,10 +166,11 @@ def training_data_info(cfg: RunConfig) -> dict[str, Any]:
     """What the evaluator must know about the training data: memory stride, task names and the camera
     image size the demonstrations were rendered at (the evaluator renders at the same size)."""
     info: dict[str, Any] = {"dataset": cfg.data.path, "memory_stride": cfg.data.memory_stride, "tasks": []}
+    paths = list(data_paths(cfg).values())
     if cfg.data.extra_paths:
-        info["datasets"] = [cfg.data.path, *cfg.data.extra_paths]
+        info["datasets"] = paths
     tasks, sizes = [], {}
-    for path in map(Path, info.get("datasets", [cfg.data.path])):
+    for path in map(Path, paths):
         task, size = _recorded_task(path)
         tasks.append(task)
         if size:
