@@ -63,10 +63,12 @@ def bump_action(path: str | Path, demo: str = "demo_0", value: float = -1.0) -> 
 
 
 def write_training_demos(path: str | Path, lengths=(14, 11, 9), image_size: int = 8, task: str | None = None,
-                         gripper_dims: int = 2, action_offset: float = 0.0, seed: int = 0) -> Path:
+                         gripper_dims: int = 2, action_offset: float = 0.0, seed: int = 0,
+                         instructions: tuple[str, ...] | None = None) -> Path:
     """A robomimic-layout file for training runs: 2 cameras, 2 proprio keys, actions that follow the
     proprio. With ``task``, env_args name it and the camera size (as a ReMemBench collection does) and
-    every demo's instruction is "do <task>"; without, instructions alternate "put item 0/1 away"."""
+    every demo's instruction is "do <task>"; without, instructions alternate "put item 0/1 away";
+    ``instructions`` cycles through the given ones instead."""
     path = Path(path)
     rng = np.random.default_rng(seed)
     kwargs = {"task": task, "camera_size": image_size} if task else {}
@@ -78,7 +80,9 @@ def write_training_demos(path: str | Path, lengths=(14, 11, 9), image_size: int 
             g = data.create_group(f"demo_{d}")
             g.attrs["num_samples"] = n
             g.attrs["model_file"] = "<mujoco/>"
-            g.attrs["ep_meta"] = json.dumps({"lang": f"do {task}" if task else f"put item {d % 2} away"})
+            lang = (instructions[d % len(instructions)] if instructions else
+                    f"do {task}" if task else f"put item {d % 2} away")
+            g.attrs["ep_meta"] = json.dumps({"lang": lang})
             pos = rng.normal(size=(n, 3)).astype(np.float32)
             actions = np.concatenate([pos[:, :2], np.full((n, 1), d, np.float32)], 1) + action_offset
             g.create_dataset("actions", data=actions)

@@ -75,6 +75,50 @@ def test_windows_run_through_the_files_in_order(tmp_path):
     assert not np.allclose(both[0]["task"].numpy(), item["task"].numpy())  # the instruction tells them apart
 
 
+def test_file_sampling_gives_every_file_the_largest_files_count_each_window_evenly_repeated(tmp_path):
+    from collections import Counter
+
+    a = write_training_demos(tmp_path / "a.hdf5", (9, 7), task="TaskA")
+    b = write_training_demos(tmp_path / "b.hdf5", (6, 8, 5), task="TaskB", seed=1)
+    one, two = _history(a), _history(b)                                     # 16 and 19 windows
+    both = MultiFileDataset([one, two], [a, b], sampling="files")
+    assert len(both) == 38 and both.samples_per_file() == {str(a): 19, str(b): 19}
+    assert both.windows_per_file() == {str(a): 16, str(b): 19}
+    drawn = Counter(both.window(i) for i in range(19))
+    assert set(drawn) == {(str(a), *one.window(k)) for k in range(16)}     # every window of the smaller file
+    assert sorted(drawn.values()) == [1] * 13 + [2] * 3                    # 3 of them twice, none more
+    assert [both.window(19 + k) for k in range(19)] == [(str(b), *two.window(k)) for k in range(19)]
+    assert both.window(-1) == (str(b), *two.window(-1))
+    assert np.allclose(both[18]["action"].numpy(), one[15]["action"].numpy())  # sample -> window, items too
+    with pytest.raises(IndexError):
+        both[38]
+
+
+def test_within_file_instruction_std_keeps_the_spread_inside_each_file(tmp_path):
+    a = write_training_demos(tmp_path / "a.hdf5", (9, 7, 8, 6), task="TaskA",
+                             instructions=("cook it for 5 seconds", "cook it for 9 seconds"))
+    b = write_training_demos(tmp_path / "b.hdf5", (6, 8, 5), task="TaskB", seed=1,
+                             instructions=("wash the apple", "wash the pear", "wash the lemon"))
+    one, two = _history(a), _history(b)
+    pooled = MultiFileDataset([one, two], [a, b]).stats["task"]
+    within = MultiFileDataset([one, two], [a, b], instruction_std="within_file").stats["task"]
+    ta, tb = one.stat_arrays()["task"].astype(np.float64), two.stat_arrays()["task"].astype(np.float64)
+    by_hand = np.sqrt((((ta - ta.mean(0)) ** 2).sum(0) + ((tb - tb.mean(0)) ** 2).sum(0)) / (len(ta) + len(tb)))
+    varies = by_hand > 1e-6
+    assert varies.sum() > 4 and np.allclose(np.array(within["std"])[varies], by_hand[varies])
+    assert np.allclose(np.array(within["std"])[~varies], 1.0)              # constant within files: left unscaled
+    assert within["mean"] == pooled["mean"]
+    # the differences between the two tasks no longer count: within-file std below the pooled one
+    assert (np.array(within["std"])[varies] <= np.array(pooled["std"])[varies] + 1e-9).all()
+    assert np.array(within["std"])[varies].sum() < 0.9 * np.array(pooled["std"])[varies].sum()
+    alone = MultiFileDataset([one], [a], instruction_std="within_file").stats["task"]
+    assert np.allclose(alone["std"], one.stats["task"]["std"])              # one file: its own statistics
+    # through the run config, into the policy the trainer builds
+    trainer = Trainer(_config(tmp_path, a, [b], file_sampling="files", instruction_std="within_file"))
+    assert trainer.dataset.sampling == "files" and len(trainer.dataset) == 2 * len(one)
+    assert np.allclose(trainer.policy.normalizer.task_std.numpy(), np.clip(within["std"], 1e-4, None), atol=1e-6)
+
+
 def test_files_that_a_policy_cannot_read_alike_are_refused_before_training(tmp_path):
     a = write_training_demos(tmp_path / "a.hdf5", (9, 7), task="TaskA")
     wider = write_training_demos(tmp_path / "wider.hdf5", (9, 7), task="TaskB", gripper_dims=3)
@@ -105,6 +149,10 @@ def test_extra_paths_are_checked_where_the_config_is_built():
         RunConfig.from_dict({"data": {"path": "a.hdf5", "extra_paths": ["b.hdf5", "a.hdf5"]}})
     with pytest.raises(ConfigError, match="data.path is empty"):
         RunConfig.from_dict({"data": {"extra_paths": ["b.hdf5"]}})
+    with pytest.raises(ConfigError, match="data.file_sampling must be 'windows' or 'files', got 'task'"):
+        RunConfig.from_dict({"data": {"path": "a.hdf5", "file_sampling": "task"}})
+    with pytest.raises(ConfigError, match="data.instruction_std must be 'pooled' or 'within_file'"):
+        RunConfig.from_dict({"data": {"path": "a.hdf5", "instruction_std": "per_task"}})
 
 
 def test_demonstration_counts_and_held_out_demos_apply_to_each_file(tmp_path):

@@ -123,6 +123,13 @@ class DataConfig:
     # more demonstration files trained on together with data.path, read with the same settings: one
     # policy for several tasks (each demo's instruction names its task). Same observation layout in all
     extra_paths: tuple[str, ...] = ()
+    # with extra_paths: "windows" samples uniformly over every file's windows (a file of more or longer
+    # demos weighs more); "files" gives each file as many samples as the largest (its windows repeated evenly)
+    file_sampling: str = "windows"
+    # with extra_paths and model.normalize_language: the instruction std is the spread over every file's
+    # instructions ("pooled") or within each file, pooled over files ("within_file": the differences
+    # within a task keep the scale they have when the task is trained alone)
+    instruction_std: str = "pooled"
     dataset: str = DEFAULT_DATASET
     encoder_id: str | None = None
     memory_steps: int | None = None
@@ -162,6 +169,10 @@ class DataConfig:
                f"data.extra_paths={list(self.extra_paths)} but data.path is empty: data.path is the first file")
         repeated = sorted({p for p in (self.path, *self.extra_paths) if (self.path, *self.extra_paths).count(p) > 1})
         _check(not repeated, f"data.extra_paths repeats {repeated}: give each demonstration file once")
+        _check(self.file_sampling in ("windows", "files"),
+               f"data.file_sampling must be 'windows' or 'files', got {self.file_sampling!r}")
+        _check(self.instruction_std in ("pooled", "within_file"),
+               f"data.instruction_std must be 'pooled' or 'within_file', got {self.instruction_std!r}")
         _check(isinstance(self.dataset, str) and ":" in self.dataset,
                f"data.dataset must be 'module:callable' (e.g. {DEFAULT_DATASET!r}), got {self.dataset!r}")
         for name in ("memory_steps", "chunk_size", "text_dim"):

@@ -88,7 +88,8 @@ def build_dataset(cfg: RunConfig, memory_steps: int, chunk_size: int, text_dim: 
     per_file = demos if demos is not None else [None] * len(paths)
     datasets = [_call_dataset(cfg, factory, p, kwargs, d) for p, d in zip(paths, per_file)]  # errors as for one file
     try:
-        return MultiFileDataset(datasets, paths)
+        return MultiFileDataset(datasets, paths, sampling=cfg.data.file_sampling,
+                                instruction_std=cfg.data.instruction_std)
     except ValueError as e:  # the files disagree: a configuration the run cannot train
         raise ConfigError(str(e)) from e
 
