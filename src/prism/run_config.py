@@ -46,6 +46,8 @@ from .config import ConfigError
 
 PRECISIONS = ("fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
+FILE_SAMPLING_MODES = ("windows", "files")  # data.file_sampling (prism.data.multitask)
+INSTRUCTION_STD_MODES = ("pooled", "within_file")  # data.instruction_std
 DEFAULT_DATASET = "prism.data.sampler:HistoryDataset"
 # Policy fields fixed by the data: a checkpoint that disagrees on these cannot be trained on it.
 LAYOUT_FIELDS = ("state_dim", "action_dim", "cameras", "tokens_per_camera", "feature_dim", "text_dim",
@@ -169,10 +171,9 @@ class DataConfig:
                f"data.extra_paths={list(self.extra_paths)} but data.path is empty: data.path is the first file")
         repeated = sorted({p for p in (self.path, *self.extra_paths) if (self.path, *self.extra_paths).count(p) > 1})
         _check(not repeated, f"data.extra_paths repeats {repeated}: give each demonstration file once")
-        _check(self.file_sampling in ("windows", "files"),
-               f"data.file_sampling must be 'windows' or 'files', got {self.file_sampling!r}")
-        _check(self.instruction_std in ("pooled", "within_file"),
-               f"data.instruction_std must be 'pooled' or 'within_file', got {self.instruction_std!r}")
+        for name, modes in (("file_sampling", FILE_SAMPLING_MODES), ("instruction_std", INSTRUCTION_STD_MODES)):
+            _check(getattr(self, name) in modes, f"data.{name} must be {' or '.join(map(repr, modes))}, "
+                                                 f"got {getattr(self, name)!r}")
         _check(isinstance(self.dataset, str) and ":" in self.dataset,
                f"data.dataset must be 'module:callable' (e.g. {DEFAULT_DATASET!r}), got {self.dataset!r}")
         for name in ("memory_steps", "chunk_size", "text_dim"):

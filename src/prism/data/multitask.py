@@ -25,10 +25,8 @@ from typing import Any, Sequence
 import numpy as np
 from torch.utils.data import ConcatDataset
 
+from ..run_config import FILE_SAMPLING_MODES, INSTRUCTION_STD_MODES
 from .stats import MIN_STD, compute_stats
-
-SAMPLING_MODES = ("windows", "files")
-INSTRUCTION_STD_MODES = ("pooled", "within_file")
 
 
 def _adapter_settings(dataset) -> Any:
@@ -43,8 +41,8 @@ class MultiFileDataset(ConcatDataset):
                  instruction_std: str = "pooled"):
         if len(datasets) != len(paths) or not datasets:
             raise ValueError(f"MultiFileDataset needs one dataset per path, got {len(datasets)} for {len(paths)}")
-        if sampling not in SAMPLING_MODES:
-            raise ValueError(f"MultiFileDataset: sampling must be one of {list(SAMPLING_MODES)}, got {sampling!r}")
+        if sampling not in FILE_SAMPLING_MODES:
+            raise ValueError(f"MultiFileDataset: sampling must be one of {list(FILE_SAMPLING_MODES)}, got {sampling!r}")
         if instruction_std not in INSTRUCTION_STD_MODES:
             raise ValueError(f"MultiFileDataset: instruction_std must be one of {list(INSTRUCTION_STD_MODES)}, "
                              f"got {instruction_std!r}")
