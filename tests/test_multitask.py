@@ -119,6 +119,28 @@ def test_within_file_instruction_std_keeps_the_spread_inside_each_file(tmp_path)
     assert np.allclose(trainer.policy.normalizer.task_std.numpy(), np.clip(within["std"], 1e-4, None), atol=1e-6)
 
 
+def test_a_run_says_what_each_file_gives_and_which_multi_file_settings_do_nothing(tmp_path, capsys):
+    a = write_training_demos(tmp_path / "a.hdf5", (9, 7), task="TaskA")
+    b = write_training_demos(tmp_path / "b.hdf5", (6, 8, 5), task="TaskB", seed=1)   # 16 and 19 windows
+    run_dir = train(_config(tmp_path, a, [b], file_sampling="files")).parent
+    info = json.loads((run_dir / "run_info.json").read_text())
+    assert info["windows_per_file"] == {str(a): 16, str(b): 19}
+    assert info["samples_per_file"] == {str(a): 19, str(b): 19} and info["dataset_windows"] == 38
+    out = capsys.readouterr().out
+    assert "2 files, 38 samples per epoch (data.file_sampling=files): a.hdf5 19 from 16 windows; " \
+           "b.hdf5 19 from 19 windows" in out and "note:" not in out
+    # settings that weigh several files, on one file, or without standardised instructions: said, not refused
+    lone = _config(tmp_path, a, [], file_sampling="files", instruction_std="within_file")
+    notes = Trainer(lone)._data_notes()
+    assert len(notes) == 2 and all("does nothing with one file" in n for n in notes)
+    assert "data.file_sampling=files" in notes[0] and "data.instruction_std=within_file" in notes[1]
+    raw = RunConfig.from_dict({**_config(tmp_path, a, [b], instruction_std="within_file").to_dict(),
+                               "model": {"policy": "prism", "d_model": 16, "n_layers": 3, "n_heads": 2,
+                                         "head_hidden": 32, "memory_steps": 4}})
+    assert Trainer(raw)._data_notes()[-1].endswith("model.normalize_language is off (instructions are not standardised)")
+    assert Trainer(_config(tmp_path, a, []))._data_notes() == []
+
+
 def test_files_that_a_policy_cannot_read_alike_are_refused_before_training(tmp_path):
     a = write_training_demos(tmp_path / "a.hdf5", (9, 7), task="TaskA")
     wider = write_training_demos(tmp_path / "wider.hdf5", (9, 7), task="TaskB", gripper_dims=3)

@@ -581,6 +581,8 @@ class Trainer:
             run_dir.mkdir(parents=True, exist_ok=True)
             (run_dir / "config.yaml").write_text(cfg.to_yaml())
             self._write_run_info(run_dir)
+            for line in self._data_notes():
+                print(f"[prism train] {cfg.name}: {line}", flush=True)
         barrier(self.dist)
         log = _RunLog(run_dir, self.state.step, enabled=self.dist.is_main, tensorboard=tc.tensorboard)
         bar = None
@@ -740,6 +742,24 @@ class Trainer:
             shutil.rmtree(policy_dir)
         tmp.rename(policy_dir)
 
+    def _data_notes(self) -> list[str]:
+        """What a run on several files samples from each, and multi-file settings this run ignores."""
+        data, notes = self.cfg.data, []
+        if callable(getattr(self.dataset, "samples_per_file", None)):
+            windows, samples = self.dataset.windows_per_file(), self.dataset.samples_per_file()
+            notes.append(f"{len(windows)} files, {len(self.dataset)} samples per epoch (data.file_sampling="
+                         f"{data.file_sampling}): " + "; ".join(f"{Path(p).name} {samples[p]} from {windows[p]} windows"
+                                                                for p in windows))
+        if not data.extra_paths:
+            for name, default in (("file_sampling", "windows"), ("instruction_std", "pooled")):
+                if getattr(data, name) != default:
+                    notes.append(f"note: data.{name}={getattr(data, name)} does nothing with one file "
+                                 "(it weighs several files given with data.extra_paths)")
+        elif data.instruction_std != "pooled" and not getattr(self.policy.config, "normalize_language", False):
+            notes.append(f"note: data.instruction_std={data.instruction_std} does nothing while "
+                         "model.normalize_language is off (instructions are not standardised)")
+        return notes
+
     def _write_run_info(self, run_dir: Path) -> None:
         info = {"policy": self.cfg.model.policy, "policy_config": self.policy.config.to_dict(),
                 "parameters": self.policy.num_parameters(), "dataset_windows": len(self.dataset),
@@ -748,6 +768,9 @@ class Trainer:
                 "device": str(self.device), "torch": torch.__version__, "observation_adapter": self.adapter,
                 "validation_demos": list(self.val_demos),
                 "validation_windows": len(self.val_dataset) if self.val_dataset is not None else 0}
+        if callable(getattr(self.dataset, "samples_per_file", None)):  # several files: what each one gives
+            info["windows_per_file"] = self.dataset.windows_per_file()
+            info["samples_per_file"] = self.dataset.samples_per_file()
         (run_dir / "run_info.json").write_text(json.dumps(info, indent=2, sort_keys=True, default=str))
 
 
