@@ -188,3 +188,5 @@ def test_demonstration_counts_and_held_out_demos_apply_to_each_file(tmp_path):
     assert trainer.training_data["demos"] == 3 and trainer.training_data["validation_demos"] == trainer.val_demos
     with pytest.raises(ConfigError, match=r"data.max_demos=4 but .*b\.hdf5 holds 3"):
         Trainer(_config(tmp_path, a, [b], max_demos=4))
+    with pytest.raises(FileNotFoundError, match=r"data.extra_paths\[0\] '.*gone.hdf5' does not exist"):
+        Trainer(_config(tmp_path, a, [tmp_path / "gone.hdf5"], val_demos=1))   # before any demo is chosen

@@ -76,9 +76,7 @@ def build_dataset(cfg: RunConfig, memory_steps: int, chunk_size: int, text_dim: 
     if not cfg.data.path:
         raise ConfigError("data.path is empty: set it to the demonstration file (e.g. data.path=data/demos.hdf5)")
     if cfg.data.dataset.startswith("prism."):
-        for name, path in data_paths(cfg).items():
-            if not Path(path).exists():
-                raise FileNotFoundError(f"{name} {path!r} does not exist")
+        check_data_files(cfg)
     kwargs = cfg.data.dataset_kwargs(memory_steps, chunk_size, text_dim)
     if not cfg.data.extra_paths:
         return _call_dataset(cfg, factory, cfg.data.path, kwargs, demos)
@@ -104,6 +102,13 @@ def _call_dataset(cfg: RunConfig, factory, path: str, kwargs: dict, demos: list[
             raise
         raise ConfigError(f"data.val_demos and data.max_demos need a dataset that reads a subset of demonstrations: "
                           f"{cfg.data.dataset} does not take demos=[...] ({e}); leave both unset") from e
+
+
+def check_data_files(cfg: RunConfig) -> None:
+    """Every demonstration file of the run exists (named by the field that gives it)."""
+    for name, path in data_paths(cfg).items():
+        if not Path(path).exists():
+            raise FileNotFoundError(f"{name} {path!r} does not exist")
 
 
 def data_paths(cfg: RunConfig) -> dict[str, str]:
@@ -332,10 +337,8 @@ class Trainer:
             raise ConfigError("data.val_demos and data.max_demos choose demonstrations of data.path, but this run "
                               "was given a built dataset; choose them yourself or leave both unset")
         if cfg.data.val_demos or cfg.data.max_demos:
+            check_data_files(cfg)
             paths = data_paths(cfg)
-            for name, path in paths.items():
-                if not Path(path).is_file():
-                    raise FileNotFoundError(f"{name} {path!r} does not exist")
             picks = [demo_selection(cfg, path) for path in paths.values()]
             train_demos, held = [t for t, _ in picks], [h for _, h in picks]
             if not cfg.data.extra_paths:
