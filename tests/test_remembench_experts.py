@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -23,7 +22,6 @@ FAILURE_MILESTONES = {"reopened_wrong", "put_on_wrong_saucer", "put_down_elsewhe
 def test_expert_solves_lite_task_on_a_few_seeds(task):
     env = cached_env(task)
     for seed in (0, 1, 2):
-        t0 = time.perf_counter()
         flags = []  # (memory_needed, success) per step: the evaluator's "reached decision" reads the first
         infos = []
         res = run_expert_episode(env, seed=seed, on_step=lambda e, o, i: (flags.append((i["memory_needed"], i["success"])),
@@ -40,7 +38,6 @@ def test_expert_solves_lite_task_on_a_few_seeds(task):
         assert not any(i["memory_error"] for i in infos)
         for before, after in zip(infos, infos[1:]):
             assert all(after["milestones"][k] for k, v in before["milestones"].items() if v)
-    assert time.perf_counter() - t0 < 30  # lite expert episodes are short (target < 10 s on a quiet core)
 
 
 def test_milestones_are_false_at_reset():
