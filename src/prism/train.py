@@ -43,7 +43,7 @@ from torch.utils.data import DataLoader
 
 from .config import ConfigError
 from .data.features import open_demo_file
-from .run_config import LAYOUT_FIELDS, RunConfig
+from .run_config import LAYOUT_FIELDS, DataConfig, RunConfig
 from .training import checkpoint as ckpt
 from .training.augment import augment_batch
 from .training.distributed import (DistInfo, all_gather_objects, all_reduce_sum, barrier, init_distributed,
@@ -745,17 +745,23 @@ class Trainer:
             shutil.rmtree(policy_dir)
         tmp.rename(policy_dir)
 
+    def _per_file_counts(self) -> tuple[dict[str, int], dict[str, int]] | None:
+        """(windows, samples per epoch) of each file of a run on several files; None for one file."""
+        if not callable(getattr(self.dataset, "samples_per_file", None)):
+            return None
+        return self.dataset.windows_per_file(), self.dataset.samples_per_file()
+
     def _data_notes(self) -> list[str]:
         """What a run on several files samples from each, and multi-file settings this run ignores."""
-        data, notes = self.cfg.data, []
-        if callable(getattr(self.dataset, "samples_per_file", None)):
-            windows, samples = self.dataset.windows_per_file(), self.dataset.samples_per_file()
+        data, notes, counts = self.cfg.data, [], self._per_file_counts()
+        if counts:
+            windows, samples = counts
             notes.append(f"{len(windows)} files, {len(self.dataset)} samples per epoch (data.file_sampling="
                          f"{data.file_sampling}): " + "; ".join(f"{Path(p).name} {samples[p]} from {windows[p]} windows"
                                                                 for p in windows))
         if not data.extra_paths:
-            for name, default in (("file_sampling", "windows"), ("instruction_std", "pooled")):
-                if getattr(data, name) != default:
+            for name in ("file_sampling", "instruction_std"):
+                if getattr(data, name) != DataConfig.__dataclass_fields__[name].default:
                     notes.append(f"note: data.{name}={getattr(data, name)} does nothing with one file "
                                  "(it weighs several files given with data.extra_paths)")
         elif data.instruction_std != "pooled" and not getattr(self.policy.config, "normalize_language", False):
@@ -771,9 +777,9 @@ class Trainer:
                 "device": str(self.device), "torch": torch.__version__, "observation_adapter": self.adapter,
                 "validation_demos": list(self.val_demos),
                 "validation_windows": len(self.val_dataset) if self.val_dataset is not None else 0}
-        if callable(getattr(self.dataset, "samples_per_file", None)):  # several files: what each one gives
-            info["windows_per_file"] = self.dataset.windows_per_file()
-            info["samples_per_file"] = self.dataset.samples_per_file()
+        counts = self._per_file_counts()
+        if counts:  # several files: what each one gives
+            info["windows_per_file"], info["samples_per_file"] = counts
         (run_dir / "run_info.json").write_text(json.dumps(info, indent=2, sort_keys=True, default=str))
 
 
