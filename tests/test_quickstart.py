@@ -83,11 +83,16 @@ def test_quickstart_smoke_end_to_end(tmp_path):
     before = demo_file.stat().st_mtime_ns
     other = tmp_path / "qs_seed1"
     assert main(["quickstart", "--smoke", "--task", "CookMeat", "--trials", "1", "--eval-seeds", "3", "--steps", "6",
+                 "--num-envs", "1", "--batched-inference", "--videos", "0",
                  "--data-from", str(out / "data"), "--out", str(other), "seed=1"]) == 0
     reused = json.loads((other / "result.json").read_text())
     assert reused["data_dir"] == str(out / "data") and not (other / "data").exists()
     assert demo_file.stat().st_mtime_ns == before
     assert reused["eval_seeds"] == [3] and reused["policies"]["prism"]["trials"] == 1
+    # the evaluation flags reach the evaluator and are recorded with its result
+    settings = json.loads((other / "eval" / "prism" / "eval.json").read_text())["settings"]
+    assert settings["inference"] == "batched" and settings["num_envs"] == 1
+    assert reused["config"]["videos"] == 0 and not list((other / "eval" / "prism").rglob("*.mp4"))
     trained = yaml.safe_load((other / "runs" / "prism" / "config.yaml").read_text())
     assert trained["seed"] == 1 and trained["train"]["max_steps"] == 6
     with pytest.raises(FileNotFoundError, match="lacks WashAndReturnToContainer-lite.hdf5"):
@@ -414,9 +419,11 @@ def test_milestone_table_pools_training_seeds():
 def test_quickstart_refuses_bad_sizes_before_any_work(tmp_path):
     from prism.cli import main
 
-    for flag in ("--steps", "--episodes", "--trials"):
+    for flag in ("--steps", "--episodes", "--trials", "--num-envs"):
         with pytest.raises(ValueError, match="must be >= 1, got 0"):
             main(["quickstart", flag, "0", "--out", str(tmp_path / "qs")])
+    with pytest.raises(ValueError, match="videos must be >= 0, got -1"):
+        main(["quickstart", "--videos", "-1", "--out", str(tmp_path / "qs")])
     assert not (tmp_path / "qs").exists()
 
 

@@ -40,6 +40,7 @@ class QuickstartConfig:
     eval_trials: int = 20
     eval_seeds: tuple[int, ...] = (0,)
     num_envs: int = 2
+    batched_inference: bool = False  # run the parallel environments through the policy as one batch
     videos: int = 1
     out: Path = Path("outputs/quickstart")
     data_from: Path | None = None  # an earlier quickstart's OUT/data: reuse its demos and cache
@@ -54,6 +55,8 @@ class QuickstartConfig:
         for name in ("episodes", "workers", "eval_trials", "num_envs", "train_processes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.videos < 0:
+            raise ValueError(f"videos must be >= 0, got {self.videos}")
 
     @classmethod
     def smoke_test(cls, **kw) -> "QuickstartConfig":
@@ -101,7 +104,7 @@ def run_quickstart(cfg: QuickstartConfig) -> dict:
         _stage(f"evaluate {name}: {cfg.eval_trials * len(cfg.eval_seeds)} closed-loop trials")
         result, seconds = evaluate_policy(name, cfg.task, cfg.variant, policy_dir, cfg.out / "eval" / name,
                                           trials=cfg.eval_trials, eval_seeds=cfg.eval_seeds, num_envs=cfg.num_envs,
-                                          videos=cfg.videos)
+                                          videos=cfg.videos, batched_inference=cfg.batched_inference)
         timings[f"eval_{name}_s"] = seconds
         evals[name] = {"success": result["success"], "trials": result["trials"], "successes": result["successes"],
                        "reached_decision": result.get("reached_decision"), "milestones": result.get("milestones", {}),
@@ -154,6 +157,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[0],
                    help="evaluation seeds (default 0; disjoint from the collection seeds)")
     p.add_argument("--workers", type=int, default=2, help="collection processes")
+    p.add_argument("--num-envs", type=int, default=2,
+                   help="parallel evaluation environments, one process each (default 2; each runs through the "
+                        "policy alone, so a trial's outcome does not depend on this number)")
+    p.add_argument("--batched-inference", action="store_true",
+                   help="run the evaluation environments through the policy as one batch (faster with many "
+                        "environments on a GPU; a trial's outcome then depends on --num-envs)")
+    p.add_argument("--videos", type=int, help="rollouts per policy saved as MP4 (default 1; 0: none)")
     p.add_argument("--train-processes", type=int, default=2,
                    help="policies trained at once, one process and one torch thread each (default 2; 1: in turn)")
     p.add_argument("--encoder", help="frozen encoder id for the feature cache (default patch4)")
@@ -168,7 +178,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     kw = dict(task=args.task, workers=args.workers, out=args.out, train_processes=args.train_processes,
-              eval_seeds=tuple(args.eval_seeds), data_from=args.data_from)
+              eval_seeds=tuple(args.eval_seeds), data_from=args.data_from, num_envs=args.num_envs,
+              batched_inference=args.batched_inference)
+    if args.videos is not None:
+        kw["videos"] = args.videos
     if args.episodes is not None:
         kw["episodes"] = args.episodes
     if args.steps is not None:
