@@ -68,6 +68,25 @@ def test_merge_refuses_grids_trained_differently(tmp_path):
     assert merge_grids([d, e], tmp_path / "merged")["inference"] == "alone"
 
 
+
+def test_merge_keeps_multitask_grids_apart_from_per_task_grids_and_other_task_sets(tmp_path):
+    """One policy trained on several tasks is another policy than one per task, and than one trained on
+    another task set: such cells never share a table. Multi-task grids split by seed merge."""
+    two = [_cell("prism", "CookMeat", 8), _cell("prism", "RetrieveOil", 2)]
+    per_task = _grid(tmp_path, "per_task", two)  # written before --multitask: read as False
+    multi = _grid(tmp_path, "multi", two, multitask=True)
+    with pytest.raises(ValueError, match="multitask: False .* vs True"):
+        merge_grids([per_task, multi], tmp_path / "merged")
+    other_set = _grid(tmp_path, "other_set", [_cell("prism", "CookMeat", 8, seed=1), _cell("prism", "RetrieveFruit", 3, seed=1)],
+                      multitask=True)
+    with pytest.raises(ValueError, match="trained its multi-task policies on CookMeat, RetrieveFruit .* other task sets"):
+        merge_grids([multi, other_set], tmp_path / "merged")
+    assert not (tmp_path / "merged").exists()
+    seed1 = _grid(tmp_path, "seed1", [_cell("prism", "CookMeat", 6, seed=1), _cell("prism", "RetrieveOil", 4, seed=1)],
+                  multitask=True)
+    merged = merge_grids([multi, seed1], tmp_path / "merged")
+    assert merged["multitask"] is True and len(merged["cells"]) == 4
+
 def test_merge_refuses_double_counting_and_unfinished_or_foreign_files(tmp_path):
     a = _grid(tmp_path, "a", [_cell("prism", "CookMeat", 8)])
     b = _grid(tmp_path, "b", [_cell("prism", "CookMeat", 5)])

@@ -353,6 +353,55 @@ def test_grid_trains_and_evaluates_a_pixel_policy_at_its_camera_size(tmp_path):
     assert not (tmp_path / "bad").exists()
 
 
+
+def test_multitask_grid_trains_one_policy_on_every_task_and_evaluates_it_on_each(tmp_path):
+    """--multitask: one run per policy and seed on all the tasks' files, one cell per task, each evaluated
+    in a folder of its own; what it cannot do is refused before any collection."""
+    from prism.cli import main
+
+    out = tmp_path / "mt"
+    toy = ["train.max_steps=3", "train.batch_size=2", "train.warmup_steps=1", "train.checkpoint_every=3",
+           "model.d_model=32", "model.head_hidden=32", "data.memory_steps=8"]
+
+    def grid(*tasks, extra=()):
+        return ["experiment", "grid", "--tasks", *tasks, "--policies", "prism", "--episodes", "1", "--trials", "1",
+                "--out", str(out), *extra, "--multitask", *toy]
+
+    for bad, message in ((grid("CookMeat"), "two or more --tasks"),
+                         (grid("CookMeat", "CookMeat"), "CookMeat given twice"),
+                         (grid("CookMeat", "RetrieveOil", extra=["--task-by-task"]), "drop --task-by-task"),
+                         ([*grid("CookMeat", "RetrieveOil"), "data.extra_paths=[a.hdf5]"],
+                          "drop the data.extra_paths override"),
+                         # overrides after --tasks are read as tasks: said so, before anything is collected
+                         (["experiment", "grid", "--out", str(out), "--tasks", "CookMeat", *toy],
+                          r"unknown task\(s\) 'train.max_steps=3'.*after '--'")):
+        with pytest.raises(ValueError, match=message):
+            main(bad)
+    assert not out.exists()
+    from prism.cli import build_parser  # what the hint says works
+
+    args = build_parser().parse_args(["experiment", "grid", "--out", str(out), "--tasks", "CookMeat", "--", *toy])
+    assert args.tasks == ["CookMeat"] and args.overrides == toy
+    assert main(grid("CookMeat", "RetrieveOil")) == 0
+    data = json.loads((out / "results.json").read_text())
+    assert data["multitask"] is True and [c["task"] for c in data["cells"]] == ["CookMeat", "RetrieveOil"]
+    run = out / "runs" / "multitask-lite-prism-seed0"
+    assert [c["checkpoint"] for c in data["cells"]] == [str(run / "policy")] * 2 and len(list((out / "runs").iterdir())) == 1
+    trained = yaml.safe_load((run / "config.yaml").read_text())["data"]
+    assert Path(trained["path"]).name == "CookMeat-lite.hdf5"
+    assert [Path(p).name for p in trained["extra_paths"]] == ["RetrieveOil-lite.hdf5"]
+    assert json.loads((run / "policy" / "training_data.json").read_text())["tasks"] == ["CookMeat", "RetrieveOil"]
+    for c in data["cells"]:
+        saved = json.loads((run / "eval" / c["task"] / "eval.json").read_text())
+        assert saved["settings"]["task"] == c["task"] and saved["tasks"][c["task"]]["trials"] == c["trials"] == 1
+    assert "data.extra_paths" not in data["training"]  # per machine, like data.path
+    # a second seed resumes the first and ensembles the two per task, in folders named as multi-task
+    assert main(grid("CookMeat", "RetrieveOil", extra=["--seeds", "0", "1", "--ensemble", "mean"])) == 0
+    data = json.loads((out / "results.json").read_text())
+    assert [(r["task"], r["seeds"]) for r in data["ensembles"]] == [("CookMeat", [0, 1]), ("RetrieveOil", [0, 1])]
+    assert sorted(p.name for p in (out / "ensembles").iterdir()) == [
+        "CookMeat-lite-prism-seeds0-1-mean-multitask", "RetrieveOil-lite-prism-seeds0-1-mean-multitask"]
+
 def test_grid_trains_tasks_together_only_when_task_by_task_leaves_processes_idle():
     from prism.cli import build_parser
     from prism.experiment import trains_tasks_together
@@ -424,6 +473,10 @@ def test_quickstart_refuses_bad_sizes_before_any_work(tmp_path):
             main(["quickstart", flag, "0", "--out", str(tmp_path / "qs")])
     with pytest.raises(ValueError, match="videos must be >= 0, got -1"):
         main(["quickstart", "--videos", "-1", "--out", str(tmp_path / "qs")])
+    with pytest.raises(ValueError, match=r"unknown task\(s\) 'CookMeet'; available: .*CookMeat"):
+        main(["quickstart", "--task", "CookMeet", "--out", str(tmp_path / "qs")])
+    with pytest.raises(ValueError, match=r"unknown task\(s\) 'CookMeet'"):
+        main(["experiment", "scaling", "--task", "CookMeet", "--out", str(tmp_path / "qs")])
     assert not (tmp_path / "qs").exists()
 
 

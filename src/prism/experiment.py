@@ -134,6 +134,23 @@ def grid_tables(cells: list[dict]) -> tuple[dict, str]:
     return table, category_markdown(table) + "\n" + task_markdown(cells) + "\n" + milestone_table(pooled_milestones(cells))
 
 
+def check_multitask(multitask: bool, tasks: list[str], overrides, parallel_tasks: bool | None = None) -> None:
+    """--multitask trains on every task's file through data.extra_paths, which the grid sets itself."""
+    if not multitask:
+        return
+    if len(tasks) < 2:
+        raise ValueError("--multitask trains one policy on several tasks: give two or more --tasks")
+    twice = sorted({t for t in tasks if tasks.count(t) > 1})
+    if twice:
+        raise ValueError(f"--multitask: {', '.join(twice)} given twice in --tasks; give each task once")
+    if parallel_tasks is False:
+        raise ValueError("--multitask trains on every task's demonstrations at once, so it collects them all "
+                         "first: drop --task-by-task")
+    if _overrides_of(overrides, "data.extra_paths"):
+        raise ValueError("--multitask sets data.extra_paths to the other tasks' demonstration files itself; "
+                         "drop the data.extra_paths override")
+
+
 def trains_tasks_together(n_tasks: int, runs_per_task: int, train_processes: int) -> bool:
     """The grid's default order: train the runs of all tasks in one pool when task by task would leave
     training processes idle (fewer runs per task than processes), else one task after another."""
@@ -146,19 +163,26 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
              train_processes: int = 2, perturb: float = 0.0, temporal_ensemble: float | None = None,
              data_from: Path | None = None, checkpoint: str = "final", parallel_tasks: bool | None = None,
              camera_size: int = DEFAULT_CAMERA_SIZE,
-             select_on: tuple[int, ...] = (), ensemble: str | None = None, batched_inference: bool = False) -> dict:
+             select_on: tuple[int, ...] = (), ensemble: str | None = None, batched_inference: bool = False,
+             multitask: bool = False) -> dict:
     from .grid_merge import declared_training
-    from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
-                           run_config_for, train_in_parallel)
+    from .pipeline import (check_tasks, check_training, data_dir_for, evaluate_policy, needs_object_coords,
+                           prepare_data, run_config_for, train_in_parallel)
     from .seed_ensembles import check_ensemble_choice
     from .seed_selection import check_selection, select_training_seeds, selection_markdown
 
+    check_tasks(tasks)
     checked = check_training(policies, recipe, overrides, encoder_id)[0]
     encoder_id = checked.data.encoder_id  # the recipe's unless --encoder; None: the policy encodes pixels
     check_checkpoint_choice(checkpoint, checked)
     check_selection(select_on, eval_seeds, seeds)
     check_ensemble_choice(ensemble, seeds)
+    check_multitask(multitask, tasks, overrides, parallel_tasks)
     training = declared_training(checked)
+    if multitask:
+        parallel_tasks = True  # every task's demonstrations are needed before the one run per policy and seed
+        print(f"grid: --multitask: one run per policy and training seed on all {len(tasks)} tasks' demonstrations, "
+              "evaluated on each task")
     if parallel_tasks is None:
         parallel_tasks = trains_tasks_together(len(tasks), len(policies) * len(seeds), train_processes)
         if parallel_tasks:
@@ -178,6 +202,22 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
                                                  overrides=list(overrides), encoder_id=encoder_id, seed=seed)
                                   for task, policy, seed, name in runs], processes=train_processes)
 
+    def train_multitask(datasets: dict[str, Path]) -> tuple[list, list[tuple[Path, float]]]:
+        """One run per policy and seed on every task's file (data.path the first, data.extra_paths the
+        rest), and one cell per task of each run."""
+        files = [datasets[task] for task in tasks]
+        extra = [f"data.extra_paths={json.dumps([str(f) for f in files[1:]])}"]
+        runs = [(policy, seed, f"multitask-{variant}-{policy}-seed{seed}") for policy in policies for seed in seeds]
+        trained = train_in_parallel([run_config_for(policy, files[0], out / "runs", name, recipe=recipe,
+                                                    overrides=[*extra, *overrides], encoder_id=encoder_id, seed=seed)
+                                     for policy, seed, name in runs], processes=train_processes)
+        cells = [((task, policy, seed, name), done) for task in tasks for (policy, seed, name), done in zip(runs, trained)]
+        return [c for c, _ in cells], [done for _, done in cells]
+
+    def eval_dir(name: str, task: str, validation: bool) -> Path:
+        folder = out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint, validation, batched_inference)
+        return folder / task if multitask else folder  # a multi-task run is evaluated on each of its tasks
+
     def collect(task: str) -> Path:
         return prepare_data(task, variant, episodes, data_dir, workers=workers, encoder_id=encoder_id,
                             object_coords=coords, perturb=perturb, camera_size=camera_size)
@@ -186,6 +226,9 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
         """(runs, their trained (policy_dir, seconds)): task by task, each task's results coming in as
         it finishes; or with parallel_tasks every task's runs in one batch after all the collection,
         so train_processes fill up even with one policy and one seed per task."""
+        if multitask:
+            yield train_multitask({task: collect(task) for task in tasks})
+            return
         if parallel_tasks:
             datasets = {task: collect(task) for task in tasks}
             every = [run for task in tasks for run in runs_of(task)]
@@ -199,15 +242,13 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     for runs, trained in trained_batches():
         for (task, policy, seed, name), (final_dir, seconds_train) in zip(runs, trained):
             policy_dir, extra = _selected_policy(final_dir, checkpoint)
-            folder = out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint, False, batched_inference)
+            folder = eval_dir(name, task, validation=False)
             result, seconds_eval = evaluate_policy(policy, task, variant, policy_dir, folder,
                                                    trials=trials, eval_seeds=eval_seeds, num_envs=num_envs, videos=1,
                                                    temporal_ensemble=temporal_ensemble,
                                                    batched_inference=batched_inference)
             if select_on:  # the same trials on the validation seeds, for choosing among training seeds
-                val, _ = evaluate_policy(policy, task, variant, policy_dir,
-                                         out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint, True,
-                                                                            batched_inference),
+                val, _ = evaluate_policy(policy, task, variant, policy_dir, eval_dir(name, task, validation=True),
                                          trials=trials, eval_seeds=tuple(select_on), num_envs=num_envs, videos=0,
                                          temporal_ensemble=temporal_ensemble, batched_inference=batched_inference)
                 extra["validation"] = {"seeds": list(select_on), "success": val["success"],
@@ -225,7 +266,8 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
               ", reported on test seeds " + ", ".join(map(str, eval_seeds)) + ":\n\n" + selection_markdown(selection)
     ensembles = evaluate_seed_ensembles(cells, out, ensemble, variant=variant, trials=trials, eval_seeds=eval_seeds,
                                         select_on=select_on, num_envs=num_envs, temporal_ensemble=temporal_ensemble,
-                                        checkpoint=checkpoint, batched_inference=batched_inference) if ensemble else []
+                                        checkpoint=checkpoint, batched_inference=batched_inference,
+                                        multitask=multitask) if ensemble else []
     if ensembles:
         from .seed_ensembles import ensemble_markdown
 
@@ -239,7 +281,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
             "encoder_id": encoder_id, "camera_size": camera_size, "temporal_ensemble": temporal_ensemble,
             "checkpoint": checkpoint, "inference": "batched" if batched_inference else "alone",
             "select_on": list(select_on), "selection": selection, "ensemble": ensemble, "ensembles": ensembles,
-            "data_dir": str(data_dir)}
+            "multitask": multitask, "data_dir": str(data_dir)}
     write_json(out / "results.json", data)
     print(md)
     return data
@@ -248,7 +290,8 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
 def evaluate_seed_ensembles(cells: list[dict], out: Path, reduce: str, *, variant: str, trials: int,
                             eval_seeds: tuple[int, ...], select_on: tuple[int, ...] = (), num_envs: int = 2,
                             temporal_ensemble: float | None = None, checkpoint: str = "final",
-                            per: str | None = None, videos: int = 1, batched_inference: bool = False) -> list[dict]:
+                            per: str | None = None, videos: int = 1, batched_inference: bool = False,
+                            multitask: bool = False) -> list[dict]:
     """Per task and policy (and per value of a scaling study's cell field ``per``: "n" or "demos") with
     two or more training seeds: their policies evaluated as one ensemble on the test seeds (and the
     validation seeds where given), each evaluation resumable."""
@@ -257,6 +300,7 @@ def evaluate_seed_ensembles(cells: list[dict], out: Path, reduce: str, *, varian
 
     # e.g. "-bestval", as the runs' folders
     execution = _eval_folder(temporal_ensemble, checkpoint, False, batched_inference)[len("eval"):]
+    execution += "-multitask" if multitask else ""  # other policies than one per task, in folders of their own
     rows = []
     for key, mine in ensemble_groups(cells, ("task", "policy", per) if per else ("task", "policy")).items():
         task, policy = key[:2]
@@ -324,10 +368,11 @@ def _run_sweep(task: str, sweep: str, values: list[int], out: Path, *, policy: s
                checkpoint: str = "final", ensemble: str | None = None,
                camera_size: int = DEFAULT_CAMERA_SIZE, cell_overrides: dict[int, list[str]] | None = None,
                extra_results: dict | None = None, batched_inference: bool = False) -> dict:
-    from .pipeline import (check_training, data_dir_for, evaluate_policy, needs_object_coords, prepare_data,
-                           run_config_for, train_in_parallel)
+    from .pipeline import (check_tasks, check_training, data_dir_for, evaluate_policy, needs_object_coords,
+                           prepare_data, run_config_for, train_in_parallel)
     from .seed_ensembles import check_ensemble_choice
 
+    check_tasks([task])
     if not values or min(values) < 1:
         raise ValueError(f"a scaling study needs positive values to sweep, got {values}")
     field = SWEEPS[sweep]
@@ -526,6 +571,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     order.add_argument("--task-by-task", dest="parallel_tasks", action="store_false",
                        help="collect, train and evaluate one task after another, each task's results as soon as "
                             "it is done (default when a task has at least --train-processes runs)")
+    g.add_argument("--multitask", action="store_true",
+                   help="one run per policy and training seed on all --tasks' demonstrations together "
+                        "(data.extra_paths; each demo's instruction names its task) and evaluate it on each task, "
+                        "instead of one policy per task; give train.max_steps=<sum of the single-task runs' steps> "
+                        "for as many passes per task")
     s = sub.add_parser("scaling", parents=[common], help="success vs memory n for one task")
     s.add_argument("--task", required=True)
     s.add_argument("--policy", default="prism")
@@ -569,7 +619,7 @@ def run(args: argparse.Namespace) -> int:
                   camera_size=args.camera_size, batched_inference=args.batched_inference)
     if args.experiment == "grid":
         run_grid(args.tasks, args.policies, args.seeds, args.out, parallel_tasks=args.parallel_tasks,
-                 select_on=tuple(args.select_on), ensemble=args.ensemble, **common)
+                 select_on=tuple(args.select_on), ensemble=args.ensemble, multitask=args.multitask, **common)
     elif args.experiment == "demos":
         run_demo_scaling(args.task, args.demos, args.out, policy=args.policy, seeds=args.seeds,
                          ensemble=args.ensemble, steps_per_demo=args.steps_per_demo, **common)

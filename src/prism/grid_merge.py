@@ -24,19 +24,20 @@ from .seed_selection import select_training_seeds, selection_markdown
 
 # grid settings every merged grid must share: the data and how the policies act
 MUST_MATCH = ("variant", "episodes", "collect_perturb", "encoder_id", "camera_size", "temporal_ensemble",
-              "checkpoint", "select_on", "inference")
+              "checkpoint", "select_on", "inference", "multitask")
 # how the policies were trained, as the grid states it (checked when a run is not on this machine)
 TRAINING = ("recipe", "overrides")
 # settings that older grids did not record yet, and what they always were then
 _DEFAULTS = {"encoder_id": "patch4", "camera_size": DEFAULT_CAMERA_SIZE, "temporal_ensemble": None, "checkpoint": "final",
-             "select_on": [], "inference": "batched"}
+             "select_on": [], "inference": "batched", "multitask": False}
 # run settings that name the run or follow from its task (data.text_encoder is compared as resolved,
 # the saved policy's, not as requested); train.py's RESUMABLE_CHANGES, which do not change a result, too
-_PER_RUN = {"name", "seed", "data.path", "data.text_encoder", "policy.action_dim", "policy.state_dim"}
+_PER_RUN = {"name", "seed", "data.path", "data.extra_paths", "data.text_encoder", "policy.action_dim",
+            "policy.state_dim"}
 
 
 # what a grid's declared training leaves out: how each run is named, seeded and stored, and its policy
-_DECLARED_PER_RUN = {"name", "output_dir", "seed", "data.path", "model.policy"}
+_DECLARED_PER_RUN = {"name", "output_dir", "seed", "data.path", "data.extra_paths", "model.policy"}
 
 
 def declared_training(run_config) -> dict:
@@ -137,6 +138,10 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
     (first_path, first), cells, seen = grids[0], [], {}
     for path, grid in grids:
         _require_same(first_path, first, path, grid, MUST_MATCH, "collected or executed")
+        if _setting(first, "multitask") and set(grid["tasks"]) != set(first["tasks"]):
+            raise ValueError(f"{path} trained its multi-task policies on {', '.join(grid['tasks'])} and {first_path} "
+                             f"on {', '.join(first['tasks'])}: policies trained on other task sets are other policies, "
+                             "so their cells would not be comparable in one table")
         for c in grid["cells"]:
             if policies is not None and c["policy"] not in policies:
                 continue

@@ -61,6 +61,22 @@ def data_dir_for(out: Path, data_from: Path | None, tasks: list[str], variant: s
     return Path(data_from)
 
 
+
+def check_tasks(tasks) -> None:
+    """Every task name is a ReMemBench task, checked before any work; a word that looks like a training
+    override (``key=value``) was most likely swallowed by an option that takes several values."""
+    import remembench
+
+    known = remembench.available_tasks()
+    unknown = [t for t in tasks if t not in known]
+    if not unknown:
+        return
+    hint = ""
+    if any("=" in t for t in unknown):
+        hint = ("; a key=value word after --tasks or --task is read as a task: give the training overrides "
+                "before the options, or after '--'")
+    raise ValueError(f"unknown task(s) {', '.join(map(repr, unknown))}; available: {', '.join(known)}{hint}")
+
 def prepare_data(task: str, variant: str, episodes: int, out_dir: Path, *, workers: int = 2, seed: int = 0,
                  encoder_id: str | None = "patch4", object_coords: bool = False, perturb: float = 0.0,
                  camera_size: int = DEFAULT_CAMERA_SIZE) -> Path:

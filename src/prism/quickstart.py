@@ -73,13 +73,11 @@ def _stage(msg: str) -> None:
 
 
 def run_quickstart(cfg: QuickstartConfig) -> dict:
-    import remembench
-
     from .evaluation.report import markdown_table, plot_gate_trace
-    from .pipeline import check_training, data_dir_for, evaluate_policy, prepare_data, run_config_for, train_in_parallel
+    from .pipeline import (check_tasks, check_training, data_dir_for, evaluate_policy, prepare_data, run_config_for,
+                           train_in_parallel)
 
-    if cfg.task not in remembench.available_tasks():
-        raise ValueError(f"unknown task {cfg.task!r}; available: {', '.join(remembench.available_tasks())}")
+    check_tasks([cfg.task])
     steps = [f"train.max_steps={cfg.train_steps}"] if cfg.train_steps is not None else []
     overrides = [*steps, *cfg.train_overrides]  # the user's overrides come last and win
     check_training(POLICIES, cfg.recipe, overrides, cfg.encoder_id)
