@@ -34,6 +34,32 @@ def _interrupted_eval_resumes(policy: str, json_path: Path) -> None:
     assert not journal.exists()
 
 
+
+def _extended_eval_reuses_finished_trials(policy_dir: Path, eval_dir: Path) -> None:
+    """An evaluation on more seeds than a finished one runs only the new seeds' trials and reports the old
+    ones as they were; one on fewer reuses them all and keeps the earlier file, which held more, beside."""
+    import prism.evaluation.runner as runner
+    from prism.pipeline import evaluate_policy
+
+    first = json.loads((eval_dir / "eval.json").read_text())["tasks"]["CookMeat"]  # 2 trials on seed 0
+    ran, real_wave = [], runner._run_wave
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(runner, "_run_wave", lambda agent, pool, wave, *a, **k: (ran.extend(s for s, _ in wave),
+                                                                               real_wave(agent, pool, wave, *a, **k))[1])
+        more, _ = evaluate_policy("prism", "CookMeat", "lite", policy_dir, eval_dir, trials=2, eval_seeds=(0, 2),
+                                  num_envs=1, videos=0)
+        assert ran == [1_020_000, 1_020_001]  # seed 2's trials only
+        assert more["per_trial"][:2] == first["per_trial"] and more["trials"] == 4
+        assert more["gate_trace"] == first["gate_trace"]  # the same first trial
+        saved = json.loads((eval_dir / "eval.json").read_text())["settings"]
+        assert saved["eval_seeds"] == [0, 2] and not list(eval_dir.glob("eval.seeds*.json"))
+        ran.clear()
+        fewer, seconds = evaluate_policy("prism", "CookMeat", "lite", policy_dir, eval_dir, trials=1,
+                                         eval_seeds=(2,), num_envs=1, videos=0)
+        assert ran == [] and fewer["per_trial"] == more["per_trial"][2:3]
+    kept = json.loads((eval_dir / "eval.seeds0-2x2.json").read_text())
+    assert kept["tasks"]["CookMeat"]["per_trial"] == more["per_trial"]  # nothing lost
+
 def test_quickstart_smoke_end_to_end(tmp_path):
     """collect -> feature cache -> train prism and prism-nomem -> closed-loop eval -> outputs."""
     from prism.cli import main
@@ -98,6 +124,7 @@ def test_quickstart_smoke_end_to_end(tmp_path):
     with pytest.raises(FileNotFoundError, match="lacks WashAndReturnToContainer-lite.hdf5"):
         main(["quickstart", "--smoke", "--data-from", str(out / "data"), "--out", str(tmp_path / "bad")])
     assert not (tmp_path / "bad").exists()
+    _extended_eval_reuses_finished_trials(out / "runs" / "prism" / "policy", out / "eval" / "prism")
 
 
 def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys):

@@ -24,7 +24,7 @@ from typing import Any
 
 from .evaluation.agents import ENSEMBLE_REDUCTIONS, EnsembleAgent, PolicyAgent
 from .evaluation.report import category_table, markdown_table, plot_gate_trace, write_json, write_videos
-from .evaluation.runner import DEFAULT_CAMERA_SIZE, RolloutConfig, RolloutResult, run_rollouts
+from .evaluation.runner import DEFAULT_CAMERA_SIZE, RolloutConfig, RolloutResult, TrialResult, run_rollouts
 from .train import TRAINING_DATA_FILE
 
 CATEGORY_NAMES = {"spatial": "spatial", "prospective": "prospective", "associative": "object-associative",
@@ -187,18 +187,22 @@ def ensemble_name(ckpts: list[Checkpoint]) -> str:
 def evaluate_checkpoint(ckpt: Checkpoint | list[Checkpoint], cfg: RolloutConfig, device: str = "cpu",
                         progress: bool = True, threads: int = 1, temporal_ensemble: float | None = None,
                         ensemble_reduce: str = "mean", journal: Path | None = None,
-                        batched_inference: bool = False) -> RolloutResult:
+                        batched_inference: bool = False, reuse: dict | None = None) -> RolloutResult:
     """Closed-loop rollouts of a checkpoint, or of several acting as one ensemble (checked to fit together,
     their chunks combined by ``ensemble_reduce``). The thread count is fixed, and each environment runs
     through the policy alone (unless ``batched_inference``), because closed loops amplify float-level
     differences: the same seeds then give the same trials on the same machine, whatever ``cfg.num_envs``.
 
     ``journal``: a file where finished trials are written down; a rerun of the same evaluation (same
-    checkpoint weights and settings) skips them (``prism.evaluation.journal``)."""
+    checkpoint weights and settings) skips them (``prism.evaluation.journal``). ``reuse``: a saved
+    result (``RolloutResult.to_dict()``) of the same evaluation on other seeds or trial counts, whose
+    trials of this evaluation's seeds are taken into the journal instead of run again (needs ``journal``)."""
     import torch
 
     from .evaluation.journal import TrialJournal
 
+    if reuse and journal is None:
+        raise ValueError("evaluate_checkpoint: reuse needs a journal to take the earlier trials into")
     torch.set_num_threads(threads)
     ckpts = ckpt if isinstance(ckpt, list) else [ckpt]
     cfg = dataclasses.replace(cfg, camera_size=camera_size_for(ckpts, cfg.camera_size),
@@ -212,6 +216,19 @@ def evaluate_checkpoint(ckpt: Checkpoint | list[Checkpoint], cfg: RolloutConfig,
                     "threads": threads, "batched_inference": batched_inference,
                     **{k: v for k, v in dataclasses.asdict(cfg).items() if k not in ignored}}
         journal = TrialJournal(journal, identity)
+        if reuse:  # an earlier evaluation's trials of these seeds, run by the same policy and settings
+            wanted = set(cfg.trial_seeds())
+            trials = []
+            for t in reuse.get("per_trial", []):
+                try:
+                    trials += [TrialResult(**t)] if int(t["seed"]) in wanted else []
+                except TypeError:  # written by another version of the evaluator: that trial runs again
+                    pass
+            first = cfg.trial_seeds()[:1] == [int(t) for t in reuse.get("seeds", [])[:1]]
+            added = journal.add_finished(trials, reuse.get("gate_trace", []) if first else [])
+            if added:
+                print(f"[eval] {added} of the {len(wanted)} trials were run by an earlier evaluation with other "
+                      "seeds or trial counts and are reused")
     if len(ckpts) == 1:
         agent = PolicyAgent(ckpts[0].policy, ckpts[0].adapter, memory_stride=ckpts[0].memory_stride, device=device,
                             temporal_ensemble=temporal_ensemble, batched=batched_inference)

@@ -234,13 +234,24 @@ def _same_evaluation(saved: dict | None, settings: dict) -> bool:
     return _saved_settings(saved) == settings
 
 
+def _other_trials_only(saved: dict | None, settings: dict) -> bool:
+    """Whether a saved evaluation ran the same policy (fingerprinted weights) the same way, each environment
+    alone, on other evaluation seeds or trial counts only: then each trial it shares with this one (the same
+    env seed) is the trial this one would run, and is reused. Batched trials depend on their batch-mates."""
+    if not isinstance(saved, dict) or not saved.get("weights_sha256") or saved.get("inference") != "alone":
+        return False
+    rest = lambda d: {k: v for k, v in d.items() if k not in ("trials", "eval_seeds")}  # noqa: E731
+    return settings.get("inference") == "alone" and rest(saved) == rest(settings)
+
+
 def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | list[Path], eval_dir: Path, *,
                     trials: int = 20, eval_seeds: tuple[int, ...] = (0,), num_envs: int = 2, videos: int = 1,
                     temporal_ensemble: float | None = None, ensemble_reduce: str = "mean",
                     batched_inference: bool = False) -> tuple[dict, float]:
     """Closed-loop evaluation of a trained policy, or of several policy folders acting as one ensemble
     (their chunks combined by ``ensemble_reduce``); a finished evaluation with the same settings is
-    read back instead of rerun, an interrupted one runs only its unfinished trials. Each environment
+    read back instead of rerun, an interrupted one runs only its unfinished trials, and one on more
+    seeds or trials than a finished one reuses that one's trials (each environment alone). Each environment
     runs through the policy alone unless ``batched_inference`` (then the outcome depends on
     ``num_envs``, which is recorded). Returns (RolloutResult.to_dict(), seconds)."""
     from .evaluate import Checkpoint, camera_size_for, evaluate_checkpoint, write_report
@@ -265,11 +276,21 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
     prints = [folder_fingerprint(p) if Path(p).is_dir() else None for p in policy_dirs]
     settings["weights_sha256"] = prints if ensemble else prints[0]
     t0 = time.perf_counter()
+    reuse = None
     if result_file.exists():
         saved = json.loads(result_file.read_text())
         if _same_evaluation(saved.get("settings"), settings):
             return saved["tasks"][task], 0.0
         before = saved.get("settings")
+        if _other_trials_only(before, settings):
+            reuse = saved["tasks"][task]
+            earlier = {int(t["seed"]) for t in reuse.get("per_trial", [])}
+            if not earlier <= set(RolloutConfig(task=task, trials=trials, seeds=eval_seeds).trial_seeds()):
+                # trials this evaluation does not run: the earlier file is kept beside, not overwritten
+                kept = result_file.with_name(f"eval.seeds{'-'.join(map(str, before['eval_seeds']))}"
+                                             f"x{before['trials']}.json")
+                result_file.replace(kept)
+                print(f"{result_file} holds trials this evaluation does not run; kept as {kept.name}")
         ran = _saved_settings(before).get("inference") if isinstance(before, dict) else None
         if ran is not None and ran != settings["inference"]:
             # another evaluator's measurement of the same policy: kept beside, not overwritten
@@ -291,7 +312,7 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
     # several checkpoints are checked to fit together there
     journal = eval_dir / "trials.jsonl"  # an interrupted evaluation resumes from its finished trials
     rollout = evaluate_checkpoint(ckpts, cfg, temporal_ensemble=temporal_ensemble, ensemble_reduce=ensemble_reduce,
-                                  journal=journal, batched_inference=batched_inference)
+                                  journal=journal, batched_inference=batched_inference, reuse=reuse)
     label = ", ".join(settings["checkpoint"]) if ensemble else settings["checkpoint"]
     write_report([rollout], eval_dir, result_file, policy, label, ckpts[0].memory_stride, extra={"settings": settings})
     journal.unlink(missing_ok=True)

@@ -70,6 +70,18 @@ class TrialJournal:
             self._rewrite(kept)  # appends must follow whole lines
         return trials, gate_trace
 
+    def add_finished(self, trials: list[TrialResult], gate_trace: list[float] = ()) -> int:
+        """Write down trials finished by an earlier evaluation of the same policy with the same settings
+        (other evaluation seeds or trial counts: a trial depends only on its seed) as if this one had run
+        them; trials already here are kept. Returns how many were added."""
+        done, trace = self.load()
+        added = [t for t in trials if t.error is None and t.seed not in done]
+        for t in added:
+            self.add_trial(t)
+        if not trace and gate_trace:
+            self.add_gate_trace(list(gate_trace))
+        return len(added)
+
     def add_trial(self, trial: TrialResult) -> None:
         self._append({"trial": _as_json(asdict(trial))})
 
