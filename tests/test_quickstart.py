@@ -60,6 +60,31 @@ def _extended_eval_reuses_finished_trials(policy_dir: Path, eval_dir: Path) -> N
     kept = json.loads((eval_dir / "eval.seeds0-2x2.json").read_text())
     assert kept["tasks"]["CookMeat"]["per_trial"] == more["per_trial"]  # nothing lost
 
+
+def _eval_on_more_seeds_reuses_the_report(policy: str, json_path: Path) -> None:
+    """prism eval with --json naming its own earlier report of the same weights runs only the seeds that report
+    lacks; a run on fewer seeds keeps the earlier report beside it."""
+    import prism.evaluation.runner as runner
+    from prism.cli import main
+
+    base = ["eval", policy, "--task", "CookMeat", "--trials", "1", "--videos", "0", "--num-envs", "1", "--json",
+            str(json_path)]
+    assert main([*base, "--seeds", "0"]) == 0
+    first = json.loads(json_path.read_text())["tasks"]["CookMeat"]
+    ran, real_wave = [], runner._run_wave
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(runner, "_run_wave", lambda agent, pool, wave, *a, **k: (ran.extend(s for s, _ in wave),
+                                                                               real_wave(agent, pool, wave, *a, **k))[1])
+        assert main([*base, "--seeds", "0", "2"]) == 0
+        assert ran == [1_020_000]
+        both = json.loads(json_path.read_text())
+        assert both["tasks"]["CookMeat"]["per_trial"][0] == first["per_trial"][0] and both["eval_seeds"] == [0, 2]
+        ran.clear()
+        assert main([*base, "--seeds", "2"]) == 0
+        assert ran == []
+    kept = json_path.with_name(f"{json_path.stem}.seeds0-2x1.json")
+    assert json.loads(kept.read_text())["tasks"] == both["tasks"]  # nothing lost
+
 def test_quickstart_smoke_end_to_end(tmp_path):
     """collect -> feature cache -> train prism and prism-nomem -> closed-loop eval -> outputs."""
     from prism.cli import main
@@ -99,6 +124,7 @@ def test_quickstart_smoke_end_to_end(tmp_path):
     assert main(["eval", members[0], str(tmp_path / "missing"), "--task", "CookMeat", "--json", str(ens)]) == 2
     assert not list(out.rglob("*.trials.jsonl")) and not list(out.rglob("trials.jsonl"))  # reports written: gone
     _interrupted_eval_resumes(members[0], tmp_path / "resumed.json")
+    _eval_on_more_seeds_reuses_the_report(members[0], tmp_path / "more_seeds.json")
     # a rerun resumes: demonstrations, cache, training and evaluation are all reused
     assert main(["quickstart", "--smoke", "--task", "CookMeat", "--out", str(out)]) == 0
     again = json.loads((out / "result.json").read_text())

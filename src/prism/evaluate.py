@@ -314,6 +314,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     ensemble = len(ckpts) > 1
     out_dir = args.out or args.json.parent
+    identity = report_identity(ckpts, args.variant, camera_size, args.temporal_ensemble,
+                               args.ensemble if ensemble else None, args.batched_inference, args.device)
+    earlier = earlier_report(args.json, identity)  # its trials of these seeds are reused
     results = []
     for t in args.task:
         cfg = RolloutConfig(task=t, variant=args.variant, trials=args.trials, seeds=tuple(args.seeds),
@@ -321,11 +324,15 @@ def run(args: argparse.Namespace) -> int:
                             camera_size=camera_size)
         results.append(evaluate_checkpoint(ckpts, cfg, args.device, temporal_ensemble=args.temporal_ensemble,
                                            ensemble_reduce=args.ensemble, journal=trial_journal(args.json, t),
-                                           batched_inference=args.batched_inference))
+                                           batched_inference=args.batched_inference,
+                                           reuse=(earlier or {}).get("tasks", {}).get(t)))
+    if earlier is not None:
+        keep_earlier_report(args.json, earlier, {r.task: {t.seed for t in r.trials} for r in results})
     # how the environments met the policy, as the grids record it: one batch makes outcomes depend on num_envs
     extra = {"temporal_ensemble": args.temporal_ensemble, "camera_size": camera_size,
              "inference": "batched" if args.batched_inference else "alone",
-             **({"num_envs": args.num_envs} if args.batched_inference else {})}
+             **({"num_envs": args.num_envs} if args.batched_inference else {}),
+             "eval_seeds": list(args.seeds), "trials": args.trials, "evaluation": identity}
     if ensemble:
         extra |= {"ensemble": [str(c.path) for c in ckpts], "ensemble_reduce": args.ensemble}
     name = ensemble_name(ckpts) if ensemble else ckpts[0].policy.name
@@ -336,6 +343,42 @@ def run(args: argparse.Namespace) -> int:
     print(data["markdown"])
     print(f"wrote {args.json}")
     return 0
+
+
+def report_identity(ckpts: list[Checkpoint], variant: str, camera_size: int, temporal_ensemble: float | None,
+                    ensemble_reduce: str | None, batched_inference: bool, device: str) -> dict:
+    """What a prism eval report's trials depend on besides their seeds: the weights and how they acted."""
+    return {"checkpoints": [{"path": str(c.path), "sha256": c.fingerprint()} for c in ckpts],
+            "memory_stride": ckpts[0].memory_stride, "variant": variant, "camera_size": camera_size,
+            "temporal_ensemble": temporal_ensemble, "ensemble_reduce": ensemble_reduce,
+            "inference": "batched" if batched_inference else "alone", "device": str(device)}
+
+
+def earlier_report(json_path: Path, identity: dict) -> dict | None:
+    """The report already at ``json_path`` if it evaluated the same weights the same way with each
+    environment alone, so each of its trials is the trial of that env seed this run would give (batched
+    trials depend on their batch-mates); else None."""
+    if identity["inference"] != "alone" or not json_path.is_file():
+        return None
+    try:
+        saved = json.loads(json_path.read_text())
+    except json.JSONDecodeError:
+        return None
+    return saved if isinstance(saved, dict) and saved.get("evaluation") == identity else None
+
+
+def keep_earlier_report(json_path: Path, earlier: dict, seeds_now: dict[str, set[int]]) -> Path | None:
+    """Before the new report replaces ``earlier``: keep it beside if it holds a trial the new one does not
+    (another task, or seeds or trials not run now), so no finished trial is lost."""
+    lost = [t for t, r in earlier.get("tasks", {}).items()
+            if not {int(x["seed"]) for x in r.get("per_trial", [])} <= seeds_now.get(t, set())]
+    if not lost:
+        return None
+    kept = json_path.with_name(f"{json_path.stem}.seeds{'-'.join(map(str, earlier.get('eval_seeds', [])))}"
+                               f"x{earlier.get('trials')}{json_path.suffix}")
+    json_path.replace(kept)
+    print(f"{json_path} held trials of {', '.join(lost)} that this evaluation does not run; kept as {kept.name}")
+    return kept
 
 
 def trial_journal(json_path: Path, task: str) -> Path:
