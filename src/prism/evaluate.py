@@ -258,6 +258,18 @@ def write_report(results: list[RolloutResult], out_dir: Path, json_path: Path, p
     return data
 
 
+def add_environment_arguments(p: argparse.ArgumentParser) -> None:
+    """How closed-loop evaluations run their environments: the same two options for prism eval, quickstart
+    and experiment."""
+    p.add_argument("--num-envs", type=int, default=2,
+                   help="parallel evaluation environments, one process each (default 2; each runs through the "
+                        "policy alone, so a trial's outcome does not depend on this number)")
+    p.add_argument("--batched-inference", action="store_true",
+                   help="run the parallel environments through the policy as one batch: faster on a GPU with many "
+                        "environments, but a trial's outcome then depends on --num-envs (float arithmetic); "
+                        "recorded with the results, which are kept apart from those run alone")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("checkpoint", type=Path, nargs="+",
                    help="policy folder written by `prism train` (or its run folder); several act as one ensemble")
@@ -268,12 +280,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "env seed 1_000_000 + 10_000*s + i, disjoint from collection seeds)")
     p.add_argument("--json", type=Path, required=True, help="results file")
     p.add_argument("--out", type=Path, help="folder for videos, plots and results.md (default: beside --json)")
-    p.add_argument("--num-envs", type=int, default=2,
-                   help="parallel environment processes (each runs through the policy alone, so a trial's outcome "
-                        "does not depend on this number)")
-    p.add_argument("--batched-inference", action="store_true",
-                   help="run the parallel environments through the policy as one batch: faster on a GPU with many "
-                        "environments, but a trial's outcome then depends on --num-envs (float arithmetic)")
+    add_environment_arguments(p)
     p.add_argument("--videos", type=int, default=2,
                    help="trials per task saved as MP4 (videos/<task>-<variant>-<agent>-seed<S>-trial<i>-<outcome>.mp4)")
     p.add_argument("--camera-size", type=int,

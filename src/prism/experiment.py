@@ -510,6 +510,8 @@ def plot_scaling(cells: list[dict], path: Path, title: str, ensembles: list[dict
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from .evaluate import add_environment_arguments
+
     sub = p.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds")
@@ -519,7 +521,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_argument("--trials", type=int, default=20, help="closed-loop trials per eval seed")
     common.add_argument("--variant", default="lite", choices=["lite", "full"])
     common.add_argument("--workers", type=int, default=2)
-    common.add_argument("--num-envs", type=int, default=2)
+    add_environment_arguments(common)
     common.add_argument("--train-processes", type=int, default=2,
                         help="runs trained at once, one process and one torch thread each (1: in turn)")
     common.add_argument("--recipe", default="quickstart.yaml",
@@ -537,10 +539,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     common.add_argument("--temporal-ensemble", type=float, metavar="M",
                         help="evaluate with ACT-style temporal ensembling of overlapping chunks (prism eval "
                              "--temporal-ensemble); default off")
-    common.add_argument("--batched-inference", action="store_true",
-                        help="run the environments of a wave through the policy as one batch (prism eval "
-                             "--batched-inference: may pay on a GPU with many environments, but a trial then "
-                             "depends on --num-envs); default: each environment alone, in its own folder")
     common.add_argument("--checkpoint", choices=CHECKPOINTS, default="final",
                         help="which policy of each run to evaluate: the last step's (final, default) or the one "
                              "with the lowest validation loss (best-val; needs data.val_demos=K among the overrides)")

@@ -146,6 +146,8 @@ def plot_success(evals: dict, path: Path, title: str) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from .evaluate import add_environment_arguments
+
     p.add_argument("--task", default=DEFAULT_TASK, help=f"lite ReMemBench task (default {DEFAULT_TASK})")
     p.add_argument("--episodes", type=int, help="demonstrations to collect (default 160; --smoke: 3)")
     p.add_argument("--steps", type=int,
@@ -155,12 +157,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[0],
                    help="evaluation seeds (default 0; disjoint from the collection seeds)")
     p.add_argument("--workers", type=int, default=2, help="collection processes")
-    p.add_argument("--num-envs", type=int, default=2,
-                   help="parallel evaluation environments, one process each (default 2; each runs through the "
-                        "policy alone, so a trial's outcome does not depend on this number)")
-    p.add_argument("--batched-inference", action="store_true",
-                   help="run the evaluation environments through the policy as one batch (faster with many "
-                        "environments on a GPU; a trial's outcome then depends on --num-envs)")
+    add_environment_arguments(p)
     p.add_argument("--videos", type=int, help="rollouts per policy saved as MP4 (default 1; 0: none)")
     p.add_argument("--train-processes", type=int, default=2,
                    help="policies trained at once, one process and one torch thread each (default 2; 1: in turn)")
