@@ -86,6 +86,7 @@ def test_merge_keeps_multitask_grids_apart_from_per_task_grids_and_other_task_se
                   multitask=True)
     merged = merge_grids([multi, seed1], tmp_path / "merged")
     assert merged["multitask"] is True and len(merged["cells"]) == 4
+    assert merged["markdown"].startswith("One policy per policy and training seed, trained on all 2 tasks together")
 
 def test_merge_refuses_double_counting_and_unfinished_or_foreign_files(tmp_path):
     a = _grid(tmp_path, "a", [_cell("prism", "CookMeat", 8)])

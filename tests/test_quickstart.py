@@ -448,6 +448,7 @@ def test_multitask_grid_trains_one_policy_on_every_task_and_evaluates_it_on_each
         saved = json.loads((run / "eval" / c["task"] / "eval.json").read_text())
         assert saved["settings"]["task"] == c["task"] and saved["tasks"][c["task"]]["trials"] == c["trials"] == 1
     assert "data.extra_paths" not in data["training"]  # per machine, like data.path
+    assert (out / "table.md").read_text().startswith("One policy per policy and training seed, trained on all 2 tasks")
     # a second seed resumes the first and ensembles the two per task, in folders named as multi-task
     assert main(grid("CookMeat", "RetrieveOil", extra=["--seeds", "0", "1", "--ensemble", "mean"])) == 0
     data = json.loads((out / "results.json").read_text())

@@ -151,6 +151,12 @@ def check_multitask(multitask: bool, tasks: list[str], overrides, parallel_tasks
                          "drop the data.extra_paths override")
 
 
+def multitask_heading(tasks: list[str]) -> str:
+    """The line above a multi-task grid's tables."""
+    return (f"One policy per policy and training seed, trained on all {len(tasks)} tasks together "
+            f"(--multitask: {', '.join(tasks)}), evaluated on each.\n\n")
+
+
 def trains_tasks_together(n_tasks: int, runs_per_task: int, train_processes: int) -> bool:
     """The grid's default order: train the runs of all tasks in one pool when task by task would leave
     training processes idle (fewer runs per task than processes), else one task after another."""
@@ -260,6 +266,8 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
                   + (f", validation {extra['validation']['success']:.2f}" if select_on else ""))
             write_json(out / "results.json", {"cells": cells})
     table, md = grid_tables(cells)
+    if multitask:  # the cells' policies are not one per task: the table says so before anything else
+        md = multitask_heading(tasks) + md
     selection = select_training_seeds(cells) if select_on else []
     if selection:
         md += "\nTraining seed chosen on validation seeds " + ", ".join(map(str, select_on)) + \

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from .evaluation.report import write_json
 from .evaluation.runner import DEFAULT_CAMERA_SIZE
-from .experiment import grid_tables
+from .experiment import grid_tables, multitask_heading
 from .seed_ensembles import ensemble_markdown
 from .seed_selection import select_training_seeds, selection_markdown
 
@@ -182,6 +182,8 @@ def merge_grids(paths: list[Path], out: Path, policies: list[str] | None = None)
                              f"{first_cell['task']} ({first_cell['source']}): " + "; ".join(differ))
 
     table, md = grid_tables(cells)
+    if _setting(first, "multitask"):
+        md = multitask_heading(first["tasks"]) + md
     selection = select_training_seeds(cells)
     if selection:
         md += "\nTraining seed chosen on the validation seeds:\n\n" + selection_markdown(selection)
