@@ -373,6 +373,11 @@ def test_a_saved_evaluation_matches_only_the_same_settings_and_weights():
     # saved before weights were fingerprinted: the rest decides, so an old grid resumes as it was
     legacy = {k: v for k, v in now.items() if k != "weights_sha256"}
     assert _same_evaluation(legacy, now) and not _same_evaluation(legacy | {"trials": 10}, now)
+    # fingerprinted weights say which policy it is, so its folder may be spelled another way; without, it may not
+    assert _same_evaluation(now | {"checkpoint": "/abs/out/runs/a/policy"}, now)
+    assert not _same_evaluation(legacy | {"checkpoint": "/abs/out/runs/a/policy"}, now)
+    members = now | {"checkpoint": ["a", "b"], "weights_sha256": ["ab", None]}  # a member's folder is missing
+    assert not _same_evaluation(members | {"checkpoint": ["x", "b"]}, members)
     # saved before the evaluator recorded how it ran the environments: it batched them (any num_envs)
     batched = now | {"inference": "batched", "num_envs": 4}
     assert _same_evaluation(dict(batched), batched)

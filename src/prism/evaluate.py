@@ -355,7 +355,8 @@ def run(args: argparse.Namespace) -> int:
 def report_identity(ckpts: list[Checkpoint], variant: str, camera_size: int, temporal_ensemble: float | None,
                     ensemble_reduce: str | None, batched_inference: bool, device: str) -> dict:
     """What a prism eval report's trials depend on besides their seeds: the weights and how they acted."""
-    return {"checkpoints": [{"path": str(c.path), "sha256": c.fingerprint()} for c in ckpts],
+    # the weights by their fingerprint, not their path: the same folder may be named another way
+    return {"weights_sha256": [c.fingerprint() for c in ckpts],
             "memory_stride": ckpts[0].memory_stride, "variant": variant, "camera_size": camera_size,
             "temporal_ensemble": temporal_ensemble, "ensemble_reduce": ensemble_reduce,
             "inference": "batched" if batched_inference else "alone", "device": str(device)}

@@ -231,7 +231,15 @@ def _same_evaluation(saved: dict | None, settings: dict) -> bool:
         settings = {k: v for k, v in settings.items() if k != "weights_sha256"}
     if "inference" not in saved:
         settings = {k: v for k, v in settings.items() if k != "num_envs"}
-    return _saved_settings(saved) == settings
+    return _without_path(_saved_settings(saved)) == _without_path(settings)
+
+
+def _without_path(settings: dict) -> dict:
+    """Settings to compare: where the weights are fingerprinted the fingerprint says which policy it is, so
+    the folder's path may be spelled another way (relative or absolute, a moved output folder)."""
+    prints = settings.get("weights_sha256")
+    prints = prints if isinstance(prints, list) else [prints]  # an ensemble's: one per member
+    return {k: v for k, v in settings.items() if k != "checkpoint"} if all(prints) else settings
 
 
 def _other_trials_only(saved: dict | None, settings: dict) -> bool:
@@ -240,7 +248,7 @@ def _other_trials_only(saved: dict | None, settings: dict) -> bool:
     env seed) is the trial this one would run, and is reused. Batched trials depend on their batch-mates."""
     if not isinstance(saved, dict) or not saved.get("weights_sha256") or saved.get("inference") != "alone":
         return False
-    rest = lambda d: {k: v for k, v in d.items() if k not in ("trials", "eval_seeds")}  # noqa: E731
+    rest = lambda d: {k: v for k, v in _without_path(d).items() if k not in ("trials", "eval_seeds")}  # noqa: E731
     return settings.get("inference") == "alone" and rest(saved) == rest(settings)
 
 
