@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -28,8 +29,9 @@ def _interrupted_eval_resumes(policy: str, json_path: Path) -> None:
     assert journal.exists()  # what a run killed before its report leaves behind
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(runner, "_run_wave", lambda *a, **k: pytest.fail("a finished trial ran again"))
-        assert main(["eval", policy, "--task", "CookMeat", "--trials", "1", "--videos", "0", "--num-envs", "1",
-                     "--json", str(json_path)]) == 0
+        # the policy folder spelled another way (relative): the same weights, so the same evaluation
+        assert main(["eval", os.path.relpath(policy), "--task", "CookMeat", "--trials", "1", "--videos", "0",
+                     "--num-envs", "1", "--json", str(json_path)]) == 0
     assert json.loads(json_path.read_text())["tasks"]["CookMeat"]["per_trial"] == before.to_dict()["per_trial"]
     assert not journal.exists()
 

@@ -210,7 +210,8 @@ def evaluate_checkpoint(ckpt: Checkpoint | list[Checkpoint], cfg: RolloutConfig,
     if journal is not None:
         # how many environments run side by side changes a trial only when they share a batch
         ignored = ("video_trials", "retries") + (() if batched_inference else ("num_envs",))
-        identity = {"checkpoints": [{"path": str(c.path), "sha256": c.fingerprint()} for c in ckpts],
+        # the weights by fingerprint, so the same folder named another way (relative, absolute) resumes
+        identity = {"weights_sha256": [c.fingerprint() for c in ckpts],
                     "memory_stride": ckpts[0].memory_stride, "temporal_ensemble": temporal_ensemble,
                     "ensemble_reduce": ensemble_reduce if len(ckpts) > 1 else None, "device": str(device),
                     "threads": threads, "batched_inference": batched_inference,

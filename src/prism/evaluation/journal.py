@@ -1,6 +1,6 @@
 """Finished trials of one evaluation, written down as they finish, so an interrupted evaluation resumes.
 
-A JSON-lines file: a header naming the evaluation (checkpoints and their weights, task, seeds,
+A JSON-lines file: a header naming the evaluation (the weights by sha256, task, seeds,
 trial count, execution options), then one line per finished trial and one for the gate trace.
 A rerun with the same header skips the trials already there; a journal of another evaluation is
 set aside (``.stale``) and the evaluation starts over; a last line cut short by a kill is dropped
