@@ -301,14 +301,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import remembench
+    from .pipeline import check_tasks
 
-    unknown = [t for t in args.task if t not in remembench.available_tasks()]
-    if unknown:
-        print(f"prism eval: unknown task(s) {unknown}; available: {', '.join(remembench.available_tasks())}",
-              file=sys.stderr)
-        return 2
     try:
+        check_tasks(args.task)
         ckpts = [Checkpoint.load(path, args.memory_stride) for path in args.checkpoint]
         camera_size = camera_size_for(ckpts, args.camera_size)
         for ckpt in ckpts:

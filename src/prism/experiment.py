@@ -185,11 +185,10 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
     check_ensemble_choice(ensemble, seeds)
     check_multitask(multitask, tasks, overrides, parallel_tasks)
     training = declared_training(checked)
-    if multitask:
-        parallel_tasks = True  # every task's demonstrations are needed before the one run per policy and seed
+    if multitask:  # every task's demonstrations are collected before the one run per policy and seed
         print(f"grid: --multitask: one run per policy and training seed on all {len(tasks)} tasks' demonstrations, "
               "evaluated on each task")
-    if parallel_tasks is None:
+    elif parallel_tasks is None:
         parallel_tasks = trains_tasks_together(len(tasks), len(policies) * len(seeds), train_processes)
         if parallel_tasks:
             print(f"grid: {len(policies) * len(seeds)} run(s) per task and {train_processes} training processes: "
@@ -217,8 +216,7 @@ def run_grid(tasks: list[str], policies: list[str], seeds: list[int], out: Path,
         trained = train_in_parallel([run_config_for(policy, files[0], out / "runs", name, recipe=recipe,
                                                     overrides=[*extra, *overrides], encoder_id=encoder_id, seed=seed)
                                      for policy, seed, name in runs], processes=train_processes)
-        cells = [((task, policy, seed, name), done) for task in tasks for (policy, seed, name), done in zip(runs, trained)]
-        return [c for c, _ in cells], [done for _, done in cells]
+        return ([(task, *run) for task in tasks for run in runs], [done for _ in tasks for done in trained])
 
     def eval_dir(name: str, task: str, validation: bool) -> Path:
         folder = out / "runs" / name / _eval_folder(temporal_ensemble, checkpoint, validation, batched_inference)

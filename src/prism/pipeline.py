@@ -61,7 +61,6 @@ def data_dir_for(out: Path, data_from: Path | None, tasks: list[str], variant: s
     return Path(data_from)
 
 
-
 def check_tasks(tasks) -> None:
     """Every task name is a ReMemBench task, checked before any work; a word that looks like a training
     override (``key=value``) was most likely swallowed by an option that takes several values."""
@@ -76,6 +75,7 @@ def check_tasks(tasks) -> None:
         hint = ("; a key=value word after --tasks or --task is read as a task: give the training overrides "
                 "before the options, or after '--'")
     raise ValueError(f"unknown task(s) {', '.join(map(repr, unknown))}; available: {', '.join(known)}{hint}")
+
 
 def prepare_data(task: str, variant: str, episodes: int, out_dir: Path, *, workers: int = 2, seed: int = 0,
                  encoder_id: str | None = "patch4", object_coords: bool = False, perturb: float = 0.0,
@@ -262,7 +262,7 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
     seeds or trials than a finished one reuses that one's trials (each environment alone). Each environment
     runs through the policy alone unless ``batched_inference`` (then the outcome depends on
     ``num_envs``, which is recorded). Returns (RolloutResult.to_dict(), seconds)."""
-    from .evaluate import Checkpoint, camera_size_for, evaluate_checkpoint, write_report
+    from .evaluate import Checkpoint, camera_size_for, evaluate_checkpoint, keep_earlier_report, write_report
     from .evaluation.journal import folder_fingerprint
     from .evaluation.runner import RolloutConfig
 
@@ -292,13 +292,10 @@ def evaluate_policy(policy: str, task: str, variant: str, policy_dir: Path | lis
         before = saved.get("settings")
         if _other_trials_only(before, settings):
             reuse = saved["tasks"][task]
-            earlier = {int(t["seed"]) for t in reuse.get("per_trial", [])}
-            if not earlier <= set(RolloutConfig(task=task, trials=trials, seeds=eval_seeds).trial_seeds()):
-                # trials this evaluation does not run: the earlier file is kept beside, not overwritten
-                kept = result_file.with_name(f"eval.seeds{'-'.join(map(str, before['eval_seeds']))}"
-                                             f"x{before['trials']}.json")
-                result_file.replace(kept)
-                print(f"{result_file} holds trials this evaluation does not run; kept as {kept.name}")
+            # trials this evaluation does not run: the earlier file is kept beside, not overwritten
+            now = set(RolloutConfig(task=task, trials=trials, seeds=eval_seeds).trial_seeds())
+            keep_earlier_report(result_file, {**saved, "eval_seeds": before["eval_seeds"], "trials": before["trials"]},
+                                {task: now})
         ran = _saved_settings(before).get("inference") if isinstance(before, dict) else None
         if ran is not None and ran != settings["inference"]:
             # another evaluator's measurement of the same policy: kept beside, not overwritten
