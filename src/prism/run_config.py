@@ -219,9 +219,11 @@ class AugmentConfig:
     proprio_noise_std: float = 0.0
     brightness: tuple[float, float] | None = None   # additive, drawn from U(lo, hi), images in [0, 1]
     contrast: tuple[float, float] | None = None     # factor around the image mean, U(lo, hi)
+    shift: float = 0.0   # random shift by up to this fraction of the image side (pixels, or patch features)
 
     def __post_init__(self) -> None:
         _check(self.proprio_noise_std >= 0, f"train.augment.proprio_noise_std must be >= 0, got {self.proprio_noise_std}")
+        _check(0 <= self.shift < 0.5, f"train.augment.shift is a fraction of the image side in [0, 0.5), got {self.shift}")
         for name in ("brightness", "contrast"):
             rng = getattr(self, name)
             if rng is not None:
@@ -319,6 +321,11 @@ class RunConfig:
                f"name must be a folder name without '/', got {self.name!r}")
         _check(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0,
                f"seed must be an integer >= 0, got {self.seed!r}")
+        encoder = self.data.encoder_id
+        _check(not self.train.augment.shift or encoder is None or encoder.startswith("patch"),
+               f"train.augment.shift={self.train.augment.shift} shifts pixels or the pooled image of "
+               f"patch<K> features; data.encoder_id={encoder!r} features were encoded by a learned "
+               f"network and cannot be shifted after the fact: use a patch encoder or images")
         # each auxiliary loss needs its per-episode target from the dataset
         for weight_field, data_flag, target, hint in (
                 ("memory_label_weight", "memory_labels", "memory class", " (ReMemBench data records it)"),

@@ -3,8 +3,14 @@
 - proprio noise: ``observation.state += N(0, std)`` (raw units, before the policy normalises)
 - brightness / contrast: on ``observation.images.*`` (pixels). One draw per window and camera,
   so the frames of a window stay consistent, as one episode filmed under one lighting.
-With cached features (``observation.features.*``) the images were encoded before training, so
-only the proprio noise applies.
+- random shift (``shift``, a fraction of the image side): the image translated by up to that
+  fraction in x and y, edges replicated, one draw per window and camera (a camera nudged for a
+  whole episode), the low-data remedy of DrQ and robomimic's crops. On pixels, and on cached
+  features of the parameter-free ``patch`` encoders, whose tokens are a pooled image: the tokens
+  are put back together into that small image, shifted by the same fraction with bilinear
+  interpolation (sub-pixel there), and split again.
+Other cached features (``observation.features.*`` of learned encoders) were encoded before
+training, so only the proprio noise applies to them.
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from ..run_config import AugmentConfig
@@ -22,6 +29,48 @@ def _uniform(shape: tuple[int, ...], low: float, high: float, gen: torch.Generat
     return (low + (high - low) * u).to(like.device)
 
 
+def shift_images(x: Tensor, shifts: Tensor) -> Tensor:
+    """``x`` (B, T, C, H, W) translated by ``shifts`` (B, 2) = (dx, dy) in fractions of the image
+    side (positive: content moves right / down), bilinear, edges replicated; one shift per window."""
+    b, t, c, h, w = x.shape
+    theta = torch.zeros(b, 2, 3, dtype=x.dtype, device=x.device)
+    theta[:, 0, 0] = theta[:, 1, 1] = 1.0
+    theta[:, :, 2] = -2.0 * shifts.to(x)     # grid coords span 2 per image side; sample from the opposite side
+    theta = theta.repeat_interleave(t, dim=0)
+    flat = x.reshape(b * t, c, h, w)
+    grid = F.affine_grid(theta, list(flat.shape), align_corners=False)
+    return F.grid_sample(flat, grid, mode="bilinear", padding_mode="border", align_corners=False).reshape(x.shape)
+
+
+def patch_tokens_to_image(tokens: Tensor) -> Tensor:
+    """``patch`` encoder tokens (B, T, g*g, p*p*3) back to the pooled image (B, T, 3, g*p, g*p)."""
+    b, t, k, d = tokens.shape
+    g, p = _square_root(k, "tokens"), _square_root(d // 3, "pixels per token")
+    if g * g != k or 3 * p * p != d:
+        raise ValueError(f"features of shape {tuple(tokens.shape)} are not a patch encoder's "
+                         "(g*g tokens of 3*p*p values): random shift applies to patch<K> / patch<K>x<P> features only")
+    x = tokens.reshape(b, t, g, g, p, p, 3)                      # (.., row, col, py, px, rgb)
+    return x.permute(0, 1, 6, 2, 4, 3, 5).reshape(b, t, 3, g * p, g * p)
+
+
+def image_to_patch_tokens(image: Tensor, num_tokens: int) -> Tensor:
+    """The inverse of :func:`patch_tokens_to_image`."""
+    b, t, _, h, _ = image.shape
+    g = _square_root(num_tokens, "tokens")
+    p = h // g
+    x = image.reshape(b, t, 3, g, p, g, p).permute(0, 1, 3, 5, 4, 6, 2)
+    return x.reshape(b, t, g * g, p * p * 3)
+
+
+def _square_root(n: int, what: str) -> int:
+    r = int(round(n ** 0.5))
+    return r if r * r == n else -1
+
+
+def _draw_shifts(n: int, max_shift: float, gen: torch.Generator) -> Tensor:
+    return (torch.rand((n, 2), generator=gen, dtype=torch.float32) * 2.0 - 1.0) * max_shift
+
+
 def augment_batch(batch: dict[str, Any], cfg: AugmentConfig, gen: torch.Generator) -> dict[str, Any]:
     """Returns a new dict; ``gen`` is a CPU generator whose state the checkpoint saves."""
     out = dict(batch)
@@ -29,7 +78,14 @@ def augment_batch(batch: dict[str, Any], cfg: AugmentConfig, gen: torch.Generato
         state = out["observation.state"]
         noise = torch.randn(state.shape, generator=gen, dtype=torch.float32).to(state.device)
         out["observation.state"] = state + cfg.proprio_noise_std * noise.to(state.dtype)
-    if cfg.brightness is None and cfg.contrast is None:
+    if cfg.shift > 0:
+        for key in sorted(k for k in out if k.startswith("observation.features.")):
+            feats = out[key]
+            if isinstance(feats, Tensor) and feats.dim() == 4:
+                image = patch_tokens_to_image(feats.float())
+                moved = shift_images(image, _draw_shifts(feats.shape[0], cfg.shift, gen))
+                out[key] = image_to_patch_tokens(moved, feats.shape[2]).to(feats.dtype)
+    if cfg.brightness is None and cfg.contrast is None and cfg.shift == 0:
         return out
     for key in sorted(k for k in out if k.startswith("observation.images.")):
         img = out[key]
@@ -43,5 +99,7 @@ def augment_batch(batch: dict[str, Any], cfg: AugmentConfig, gen: torch.Generato
             x = (x - mean) * c + mean
         if cfg.brightness is not None:
             x = x + _uniform(per_window, *cfg.brightness, gen, x)
+        if cfg.shift > 0 and x.dim() == 5:
+            x = shift_images(x, _draw_shifts(x.shape[0], cfg.shift, gen))
         out[key] = x.clamp(0.0, 1.0)
     return out
