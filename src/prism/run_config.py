@@ -213,8 +213,9 @@ class DataConfig:
 
 @dataclass
 class AugmentConfig:
-    """The paper's augmentations. Brightness/contrast apply to ``observation.images.*`` only (one
-    draw per window and camera); with cached features only the proprio noise applies."""
+    """The paper's augmentations, and a random shift. Brightness/contrast apply to
+    ``observation.images.*`` only (one draw per window and camera); the shift to images and to cached
+    ``patch`` features; with a learned encoder's cached features only the proprio noise applies."""
 
     proprio_noise_std: float = 0.0
     brightness: tuple[float, float] | None = None   # additive, drawn from U(lo, hi), images in [0, 1]
