@@ -320,37 +320,37 @@ def test_augmentations_touch_state_and_pixels_not_features():
 
 
 def test_random_shift_moves_patch_features_as_the_shifted_image_would_encode():
-    from prism.encoders.frozen import load_frozen_encoder
-    from prism.training.augment import image_to_patch_tokens, patch_tokens_to_image, shift_images
+    from prism.encoders.frozen import load_frozen_encoder, pooled_image_to_tokens, tokens_to_pooled_image
+    from prism.training.augment import shift_images
 
     enc = load_frozen_encoder("patch4")                 # 2x2 tokens of 4x4 RGB: an 8x8 image at 8x8 px
     frames = np.random.default_rng(0).integers(0, 256, (3, 8, 8, 3), dtype=np.uint8)
     tokens = enc.encode(frames)[None]                    # (B=1, T=3, 4, 48)
-    image = patch_tokens_to_image(tokens)
+    image = tokens_to_pooled_image(tokens)
     assert torch.allclose(image[0], torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255 - 0.5, atol=1e-6)
-    assert torch.equal(image_to_patch_tokens(image, 4), tokens)
+    assert torch.equal(pooled_image_to_tokens(image, 2), tokens)
     # one pixel (1/8 of the side) to the right, edges replicated: the encoding of the shifted frames
     moved = np.concatenate([frames[:, :, :1], frames[:, :, :-1]], axis=2)
-    shifted = image_to_patch_tokens(shift_images(image, torch.tensor([[1 / 8, 0.0]])), 4)
+    shifted = pooled_image_to_tokens(shift_images(image, torch.tensor([[1 / 8, 0.0]])), 2)
     assert torch.allclose(shifted, enc.encode(moved)[None], atol=1e-6)
     moved_up = np.concatenate([frames[:, 1:], frames[:, -1:]], axis=1)
-    shifted_up = image_to_patch_tokens(shift_images(image, torch.tensor([[0.0, -1 / 8]])), 4)
+    shifted_up = pooled_image_to_tokens(shift_images(image, torch.tensor([[0.0, -1 / 8]])), 2)
     assert torch.allclose(shifted_up, enc.encode(moved_up)[None], atol=1e-6)
     with pytest.raises(ValueError, match="patch encoder's"):
-        patch_tokens_to_image(torch.zeros(1, 2, 4, 50))
+        tokens_to_pooled_image(torch.zeros(1, 2, 4, 50))
 
 
 def test_random_shift_augments_features_and_pixels_once_per_window():
     g = torch.Generator().manual_seed(0)
     ramp = torch.linspace(-0.5, 0.5, 8).expand(8, 8)                   # brighter to the right
     image = torch.stack([ramp] * 3)[None, None].expand(32, 4, 3, 8, 8).contiguous()
-    from prism.training.augment import image_to_patch_tokens, patch_tokens_to_image
+    from prism.encoders.frozen import pooled_image_to_tokens, tokens_to_pooled_image
 
-    batch = {"observation.features.cam0": image_to_patch_tokens(image, 4),
-             "observation.images.cam1": (image[:, :, :, :, :] + 0.5).mul(255).round().to(torch.uint8),
+    batch = {"observation.features.cam0": pooled_image_to_tokens(image, 2),
+             "observation.images.cam1": (image + 0.5).mul(255).round().to(torch.uint8),
              "observation.state": torch.zeros(32, 4, 5)}
     out = augment_batch(batch, AugmentConfig(shift=0.1), g)
-    moved = patch_tokens_to_image(out["observation.features.cam0"])
+    moved = tokens_to_pooled_image(out["observation.features.cam0"])
     assert torch.equal(out["observation.state"], batch["observation.state"])      # no noise asked for
     delta = (moved - image)[..., 4, 4]                                # the centre pixel, per window and frame
     assert torch.allclose(delta, delta[:, :1].expand_as(delta))     # one draw per window

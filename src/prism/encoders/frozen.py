@@ -102,9 +102,29 @@ class PatchPoolEncoder(FrozenEncoder):
 
     def _encode(self, images: Tensor) -> Tensor:
         g, p = self.grid, self.pool
-        x = F.adaptive_avg_pool2d(images, (g * p, g * p)) - 0.5        # (n, 3, g*p, g*p)
-        x = x.reshape(x.shape[0], 3, g, p, g, p).permute(0, 2, 4, 3, 5, 1)  # (n, g, g, p, p, 3)
-        return x.reshape(x.shape[0], g * g, p * p * 3)
+        return pooled_image_to_tokens(F.adaptive_avg_pool2d(images, (g * p, g * p)) - 0.5, g)
+
+
+def pooled_image_to_tokens(image: Tensor, grid: int) -> Tensor:
+    """The ``patch`` token layout: a pooled image (..., 3, g*p, g*p) cut into g x g patches, row by
+    row, each flattened as (y, x, rgb) -> (..., g*g, p*p*3)."""
+    *lead, _, h, _ = image.shape
+    p = h // grid
+    x = image.reshape(*lead, 3, grid, p, grid, p)
+    x = x.permute(*range(len(lead)), -4, -2, -3, -1, -5)           # (..., row, col, y, x, rgb)
+    return x.reshape(*lead, grid * grid, p * p * 3)
+
+
+def tokens_to_pooled_image(tokens: Tensor) -> Tensor:
+    """The inverse of :func:`pooled_image_to_tokens`: (..., g*g, p*p*3) -> (..., 3, g*p, g*p)."""
+    *lead, k, d = tokens.shape
+    g, p = round(k ** 0.5), round((d // 3) ** 0.5)
+    if g * g != k or 3 * p * p != d:
+        raise ValueError(f"features of shape {tuple(tokens.shape)} are not a patch encoder's "
+                         "(g*g tokens of 3*p*p values): random shift applies to patch<K> / patch<K>x<P> features only")
+    n = len(lead)
+    x = tokens.reshape(*lead, g, g, p, p, 3)                       # (..., row, col, y, x, rgb)
+    return x.permute(*range(n), n + 4, n, n + 2, n + 1, n + 3).reshape(*lead, 3, g * p, g * p)
 
 
 class ModuleEncoder(FrozenEncoder):

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..encoders.frozen import pooled_image_to_tokens, tokens_to_pooled_image
 from ..run_config import AugmentConfig
 
 
@@ -42,31 +43,6 @@ def shift_images(x: Tensor, shifts: Tensor) -> Tensor:
     return F.grid_sample(flat, grid, mode="bilinear", padding_mode="border", align_corners=False).reshape(x.shape)
 
 
-def patch_tokens_to_image(tokens: Tensor) -> Tensor:
-    """``patch`` encoder tokens (B, T, g*g, p*p*3) back to the pooled image (B, T, 3, g*p, g*p)."""
-    b, t, k, d = tokens.shape
-    g, p = _square_root(k, "tokens"), _square_root(d // 3, "pixels per token")
-    if g * g != k or 3 * p * p != d:
-        raise ValueError(f"features of shape {tuple(tokens.shape)} are not a patch encoder's "
-                         "(g*g tokens of 3*p*p values): random shift applies to patch<K> / patch<K>x<P> features only")
-    x = tokens.reshape(b, t, g, g, p, p, 3)                      # (.., row, col, py, px, rgb)
-    return x.permute(0, 1, 6, 2, 4, 3, 5).reshape(b, t, 3, g * p, g * p)
-
-
-def image_to_patch_tokens(image: Tensor, num_tokens: int) -> Tensor:
-    """The inverse of :func:`patch_tokens_to_image`."""
-    b, t, _, h, _ = image.shape
-    g = _square_root(num_tokens, "tokens")
-    p = h // g
-    x = image.reshape(b, t, 3, g, p, g, p).permute(0, 1, 3, 5, 4, 6, 2)
-    return x.reshape(b, t, g * g, p * p * 3)
-
-
-def _square_root(n: int, what: str) -> int:
-    r = int(round(n ** 0.5))
-    return r if r * r == n else -1
-
-
 def _draw_shifts(n: int, max_shift: float, gen: torch.Generator) -> Tensor:
     return (torch.rand((n, 2), generator=gen, dtype=torch.float32) * 2.0 - 1.0) * max_shift
 
@@ -82,9 +58,9 @@ def augment_batch(batch: dict[str, Any], cfg: AugmentConfig, gen: torch.Generato
         for key in sorted(k for k in out if k.startswith("observation.features.")):
             feats = out[key]
             if isinstance(feats, Tensor) and feats.dim() == 4:
-                image = patch_tokens_to_image(feats.float())
+                image = tokens_to_pooled_image(feats.float())
                 moved = shift_images(image, _draw_shifts(feats.shape[0], cfg.shift, gen))
-                out[key] = image_to_patch_tokens(moved, feats.shape[2]).to(feats.dtype)
+                out[key] = pooled_image_to_tokens(moved, round(feats.shape[2] ** 0.5)).to(feats.dtype)
     if cfg.brightness is None and cfg.contrast is None and cfg.shift == 0:
         return out
     for key in sorted(k for k in out if k.startswith("observation.images.")):
