@@ -103,22 +103,24 @@ class FakeMemoryEnv(gym.Env):
 
 
 class FakeExpert:
-    """Presses on every other step until the remembered count is reached, then waits."""
+    """Presses on every other step until the remembered count is reached, then waits. Closed loop,
+    like the real experts: it counts the presses the env has seen, so it also finishes an episode
+    that something else (a DAgger driver) began."""
 
     def __init__(self, env, noise: float = 0.0, seed: int | None = None):
+        self.env = env.unwrapped
         self.noise = noise
         self.rng = np.random.default_rng(seed)
         self.memory: dict = {}
 
     def reset(self, obs, info) -> None:
-        self.memory = {"remaining": int(info["privileged"]["target"]), "t": 0}
+        self.memory = {"target": int(info["privileged"]["target"]), "t": 0}
 
     def act(self, obs, info) -> np.ndarray:
         action = np.zeros(ACTION_DIM, np.float32)
         action[:3] = self.rng.normal(0.0, 0.1 + self.noise, 3)
-        if self.memory["remaining"] > 0 and self.memory["t"] % 2 == 0:
+        if self.env.presses < self.memory["target"] and self.memory["t"] % 2 == 0:
             action[10] = 1.0
-            self.memory["remaining"] -= 1
         self.memory["t"] += 1
         return action
 
@@ -168,3 +170,36 @@ def make_growing_camera_env(task: str, variant: str = "lite", **options) -> Fake
     """Camera size set by FAKE_ENV_CAMERA (read per construction): an env inconsistent between runs."""
     options["camera_size"] = int(os.environ.get("FAKE_ENV_CAMERA", "8"))
     return FakeMemoryEnv(task, variant, **options)
+
+
+class FakeDriver:
+    """Stands in for a trained policy in DAgger-style collection: it drifts the arm along +x and presses
+    the button as often as the instruction says (reading the env, not a memory), every fifth step."""
+
+    def __init__(self, env, driver_args: str | None = None):
+        self.env = env.unwrapped
+        self.push = float(driver_args or 0.3)
+
+    def reset(self, obs, info) -> None:
+        self.t = 0
+
+    def act(self, obs, info) -> np.ndarray:
+        action = np.zeros(ACTION_DIM, np.float32)
+        action[0] = self.push
+        if self.t % 5 == 0 and self.env.presses < self.env.target:
+            action[10] = 1.0
+        self.t += 1
+        return action
+
+
+def make_fake_driver(env, driver_args: str | None = None) -> FakeDriver:
+    return FakeDriver(env, driver_args)
+
+
+class NaNDriver(FakeDriver):
+    def act(self, obs, info) -> np.ndarray:
+        return np.full(ACTION_DIM, np.nan, np.float32)
+
+
+def make_nan_driver(env, driver_args: str | None = None) -> NaNDriver:
+    return NaNDriver(env, driver_args)

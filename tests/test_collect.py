@@ -171,6 +171,60 @@ def test_perturbed_collection_records_labels_and_what_was_executed(tmp_path):
         assert a.content_hash() == b.content_hash(), "the perturbation is seeded by the episode seed"
 
 
+def test_driven_collection_labels_every_step_with_the_expert_and_hands_over_at_k(tmp_path):
+    """DAgger-style: the driver executes the first K steps (K per episode seed, within the handover
+    range of the horizon), the expert's actions are the labels throughout and are executed from K on."""
+    kw = dict(seed=4, driver="_collect_helpers:make_fake_driver", driver_args="0.3", handover=(0.1, 0.3))
+    out = fake_collect(tmp_path / "dagger.hdf5", 3, **kw)
+    cfg = CollectConfig(task="Fake", episodes=3, out=tmp_path / "x.hdf5", **FAKE_FACTORIES, **kw)
+    from remembench.collect import EpisodeRunner
+
+    runner = EpisodeRunner(cfg)
+    finished_by_expert = 0
+    try:
+        with h5py.File(out, "r") as f:
+            for d in f["data"]:
+                g = f["data"][d]
+                labels, executed, states = g["actions"][()], g["executed_actions"][()], g["states"][()]
+                meta = json.loads(g.attrs["ep_meta"])
+                k = meta["handover_step"]
+                assert k == runner.handover_step(meta["seed"]), "K is a function of the episode seed"
+                assert 4 <= k <= 12, "within handover x horizon (40 steps)"
+                assert meta["driver"] == kw["driver"] and meta["driver_args"] == "0.3"
+                finished_by_expert += k < len(labels)
+                k = min(k, len(labels))
+                # the driver's actions were executed before K (its +0.3 drift), the expert's after
+                np.testing.assert_allclose(executed[:k, 0], 0.3)
+                assert not np.allclose(labels[:k, 0], 0.3), "labels stay the expert's while the driver acts"
+                np.testing.assert_array_equal(executed[k:], labels[k:])
+                np.testing.assert_allclose(states[1:, 2:5], states[:-1, 2:5] + 0.05 * executed[:-1, :3], atol=1e-5)
+    finally:
+        runner.close()
+    assert finished_by_expert >= 1, "with these seeds the expert takes over and finishes some episodes"
+    DemoFile(out).validate()
+    assert len({runner.handover_step(s) for s in range(2**31, 2**31 + 50)}) > 3, "K varies with the seed"
+    # resume refuses another driver (its args name the policy, so another policy is another collection)
+    with pytest.raises(CollectionError, match=r"driver_args: '0.3' there vs '0.2' now"):
+        fake_collect(out, 3, **{**kw, "driver_args": "0.2"})
+    with pytest.raises(CollectionError, match=r"driver: '_collect_helpers:make_fake_driver' there vs None now"):
+        fake_collect(out, 3, seed=4)
+    assert fake_collect(out, 3, **kw) == out  # the same settings: finished, nothing to do
+
+
+def test_driver_settings_are_checked(tmp_path):
+    base = dict(task="Fake", episodes=1, out=tmp_path / "d.hdf5")
+    with pytest.raises(CollectionError, match="only apply with a driver"):
+        CollectConfig(**base, handover=(0.1, 0.2))
+    for bad in ((0.5, 0.2), (-0.1, 0.5), (0.1, 1.5), (0.1,), "early"):
+        with pytest.raises(CollectionError, match="handover"):
+            CollectConfig(**base, driver="m:f", handover=bad)
+    with pytest.raises(CollectionError, match="driver must be 'module:function'"):
+        CollectConfig(**base, driver="nocolon")
+    assert CollectConfig(**base, driver="m:f").handover == (0.2, 0.8), "the default handover range"
+    with pytest.raises(CollectionError, match="the driver returned an action of shape"):
+        fake_collect(tmp_path / "nan.hdf5", 1, driver="_collect_helpers:make_nan_driver")
+
+
 # ----------------------------------------------------------------------------- resume
 
 def test_rerun_is_a_noop_and_a_larger_n_extends_the_file(tmp_path):

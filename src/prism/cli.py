@@ -11,6 +11,7 @@ COMMANDS = {
     "quickstart": ("prism.quickstart", "collect demos, train PRISM and PRISM-no-memory, evaluate both"),
     "train": ("prism.train", "train a policy from a config file"),
     "eval": ("prism.evaluate", "closed-loop evaluation of a checkpoint in ReMemBench"),
+    "dagger": ("prism.dagger", "DAgger-style demos: a trained policy drives, the scripted expert labels and finishes"),
     "compare": ("prism.evaluation.compare", "evaluations side by side: success with 95%% intervals, paired differences"),
     "experiment": ("prism.experiment", "grid of tasks x policies x seeds; memory-scaling study"),
     "bench": ("prism.bench.cli", "benchmarks (efficiency of memory architectures)"),

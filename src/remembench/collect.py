@@ -20,6 +20,13 @@ Memory
   An episode is held in memory until it succeeds (failed attempts are never written): about
   2 x H x W x 3 bytes per control step per worker, ~30 MB for a 300-step lite episode at 128 px.
 
+DAgger-style collection (--driver)
+  A driver (e.g. a trained policy, ``prism dagger``) acts for the first K steps of each episode, K
+  drawn per episode seed in ``--handover LO HI`` x the task horizon; the expert runs beside it all
+  along (its plan follows the real state) and takes over at K. ``actions`` are the expert's at every
+  step: labels for the states the driver led to. Episodes that do not end in success are discarded
+  like failed expert attempts; ``ep_meta['handover_step']`` records K.
+
 Seeds
   Episode i (0-based) tries env seeds ``episode_seed(S, i, attempt)`` for attempt = 0, 1, ...
   until the expert succeeds: ``2**31 + x % 2**31`` with x the first 32 bits of
@@ -62,9 +69,11 @@ except ImportError:  # pragma: no cover - non-POSIX
 PART_PATTERN = re.compile(r"^episode_(\d+)\.hdf5$")
 # Settings that decide what episode i contains: a resume must use the same ones.
 RESUME_KEYS = ("task", "variant", "seed", "camera_size", "render", "horizon", "noise",
-               "max_steps", "env_factory", "expert_factory", "object_coords", "perturb", "perturb_steps")
+               "max_steps", "env_factory", "expert_factory", "object_coords", "perturb", "perturb_steps",
+               "driver", "driver_args", "handover")
 # what files written before a setting existed were collected with
-RESUME_DEFAULTS = {"object_coords": False, "perturb": 0.0, "perturb_steps": 10.0}
+RESUME_DEFAULTS = {"object_coords": False, "perturb": 0.0, "perturb_steps": 10.0, "driver": None,
+                   "driver_args": None, "handover": None}
 ARM_TRANSLATION = slice(0, 3)  # PandaOmron BASIC controller: arm dx, dy, dz (docs/interfaces.md section 1)
 
 
@@ -75,6 +84,8 @@ class CollectionError(RuntimeError):
 # Collection seeds live in [2**31, 2**32): disjoint from every evaluation seed below 2**31
 # (prism.evaluate uses 1_000_000 + 10_000*s + i), so no test episode is a training episode.
 COLLECTION_SEED_BASE = 2**31
+# with a driver: it hands over to the expert somewhere between 20 % and 80 % of the task horizon
+DEFAULT_HANDOVER = (0.2, 0.8)
 
 
 def episode_seed(seed: int, index: int, attempt: int) -> int:
@@ -108,6 +119,15 @@ class CollectConfig:
     perturb: float = 0.0
     perturb_steps: float = 10.0
     object_coords: bool = False  # also record obs/object_coords(_is_pad), for coordinate-memory baselines
+    # DAgger-style collection: ``driver`` ("module:function", called as FUNC(env, driver_args) once per
+    # worker) returns an object with reset(obs, info) and act(obs, info) -> action, e.g. a trained
+    # policy. It drives each episode's first K control steps, K drawn per episode seed uniformly in
+    # [handover[0], handover[1]] x the task horizon, and the expert (with ``perturb``) finishes the
+    # episode; ``actions`` holds the expert's action at every step (the label of the states the driver
+    # led to), ``executed_actions`` what was executed. Only episodes that end in success are kept.
+    driver: str | None = None
+    driver_args: str | None = None
+    handover: tuple[float, float] | None = None
     max_attempts: int = 20
     max_steps: int = 20_000
     compression: str | None = "lzf"
@@ -137,7 +157,21 @@ class CollectConfig:
         self.perturb, self.perturb_steps = float(self.perturb), float(self.perturb_steps)
         if self.compression not in COMPRESSIONS:
             raise CollectionError(f"compression must be one of {COMPRESSIONS}, got {self.compression!r}")
-        for name in ("env_factory", "expert_factory"):
+        if self.driver is None and (self.driver_args is not None or self.handover is not None):
+            raise CollectionError("driver_args and handover only apply with a driver (DAgger-style collection)")
+        if self.driver is not None:
+            if self.handover is None:
+                self.handover = DEFAULT_HANDOVER
+            try:
+                lo, hi = (float(v) for v in self.handover)
+            except (TypeError, ValueError):
+                raise CollectionError(f"handover must be two fractions of the horizon (LO, HI), got "
+                                      f"{self.handover!r}") from None
+            if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 <= lo <= hi <= 1.0):
+                raise CollectionError(f"handover must satisfy 0 <= LO <= HI <= 1 (fractions of the task "
+                                      f"horizon), got {self.handover!r}")
+            self.handover = (lo, hi)
+        for name in ("env_factory", "expert_factory", "driver"):
             value = getattr(self, name)
             if value is not None and (not isinstance(value, str) or ":" not in value):
                 raise CollectionError(f"{name} must be 'module:function', got {value!r}")
@@ -145,8 +179,8 @@ class CollectConfig:
             raise CollectionError(f"--out {self.out} should end in .hdf5 (or .h5)")
 
     def settings(self) -> dict[str, Any]:
-        """What a resumed run must agree on (workers and N may change between runs)."""
-        return {k: getattr(self, k) for k in RESUME_KEYS}
+        """What a resumed run must agree on (workers and N may change between runs); JSON types."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k in RESUME_KEYS for v in [getattr(self, k)]}
 
     @property
     def parts_dir(self) -> Path:
@@ -223,25 +257,47 @@ class EpisodeRunner:
         self.env = make_env(cfg.task, cfg.variant, **cfg.env_options())
         self.env_args = _jsonable_env_args(self.env, cfg)
         self.action_shape = tuple(self.env.action_space.shape)
+        self.driver = _resolve(cfg.driver)(self.env, cfg.driver_args) if cfg.driver else None
         self.failed_attempts = 0
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
             self.env.close()
 
+    def handover_step(self, seed: int) -> int:
+        """The control step at which the driver hands the episode from ``seed`` to the expert (0: no driver)."""
+        if self.driver is None:
+            return 0
+        horizon = int(getattr(self.env.unwrapped, "horizon", None) or self.cfg.max_steps)
+        lo, hi = self.cfg.handover
+        rng = np.random.default_rng([int(seed), 0xDA66E])  # reproducible per episode seed
+        return int(rng.integers(round(lo * horizon), round(hi * horizon) + 1))
+
+    def _driver_action(self, obs, info) -> np.ndarray:
+        action = np.asarray(self.driver.act(obs, info), dtype=np.float32)
+        if action.shape != self.action_shape or not np.isfinite(action).all():
+            raise CollectionError(f"the driver returned an action of shape {action.shape} (finite: "
+                                  f"{bool(np.isfinite(action).all())}); the {self.cfg.task} env expects finite "
+                                  f"actions of shape {self.action_shape}")
+        return action
+
     def rollout(self, seed: int) -> tuple[EpisodeRecord | None, dict[str, Any]]:
-        """One expert episode from ``seed``; the record is None when the expert failed."""
+        """One expert episode from ``seed`` (with a driver: the driver acts for the first
+        ``handover_step(seed)`` steps, the expert labels every step); None when it failed."""
         env, unwrapped = self.env, self.env.unwrapped
         obs, info = env.reset(seed=seed)
         expert = self.make_expert(env, self.cfg.noise, seed)
         expert.reset(obs, info)
+        handover = self.handover_step(seed)
+        if self.driver is not None:
+            self.driver.reset(obs, info)
         instruction = str(obs.get("instruction", ""))
         keys = [k for k in obs if k != "instruction"]
         frames: dict[str, list[np.ndarray]] = {k: [] for k in keys}
         states, actions, executed, rewards = [], [], [], []
         perturbation = _Perturbation(self.cfg.perturb, self.cfg.perturb_steps, seed)
         success = False
-        for _ in range(self.cfg.max_steps):
+        for t in range(self.cfg.max_steps):
             states.append(np.asarray(unwrapped.get_state(), dtype=np.float64).ravel())
             for k in keys:
                 frames[k].append(np.asarray(obs[k]))
@@ -250,7 +306,7 @@ class EpisodeRunner:
                 raise CollectionError(f"the expert returned an action of shape {action.shape}; the "
                                       f"{self.cfg.task} env expects {self.action_shape}")
             actions.append(action)
-            step_action = perturbation(action)
+            step_action = self._driver_action(obs, info) if t < handover else perturbation(action)
             executed.append(step_action)
             obs, reward, terminated, truncated, info = env.step(step_action)
             rewards.append(float(reward))
@@ -265,12 +321,14 @@ class EpisodeRunner:
         for key in ("memory_variable", "memory_value"):
             if key not in ep_meta and key in info:
                 ep_meta[key] = info[key]
+        if self.driver is not None:  # the driver executed the first handover_step actions (all, if fewer)
+            ep_meta["handover_step"] = handover
         model_file = unwrapped.model_xml() if hasattr(unwrapped, "model_xml") else ""
         record = EpisodeRecord(
             actions=np.stack(actions), states=np.stack(states),
             obs={k: np.stack(v) for k, v in frames.items()}, model_file=model_file,
             ep_meta=ep_meta, rewards=np.asarray(rewards, dtype=np.float32),
-            executed_actions=np.stack(executed) if perturbation.active else None)
+            executed_actions=np.stack(executed) if perturbation.active or self.driver is not None else None)
         return record, dict(info)
 
     def collect_episode(self, index: int, parts_dir: Path) -> dict[str, Any]:
@@ -286,7 +344,9 @@ class EpisodeRunner:
             record.ep_meta.update(task=cfg.task, variant=cfg.variant, episode_index=index, seed=seed,
                                   attempt=attempt, expert_noise=cfg.noise, success=True,
                                   **({"perturb": cfg.perturb, "perturb_steps": cfg.perturb_steps}
-                                     if cfg.perturb > 0 else {}))
+                                     if cfg.perturb > 0 else {}),
+                                  **({"driver": cfg.driver, "driver_args": cfg.driver_args}
+                                     if cfg.driver else {}))
             write_episode_file(part_path(parts_dir, index), record, self.env_args,
                                {**cfg.settings(), "episode_index": index}, cfg.compression)
             return {"index": index, "seed": seed, "attempt": attempt,
@@ -645,7 +705,8 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 1, seed: i
     """Collect ``episodes`` successful expert demos of ``task`` into ``out``; resume if interrupted.
 
     ``options`` are the other :class:`CollectConfig` fields (camera_size, render, horizon,
-    noise, perturb, perturb_steps, max_attempts, compression, env_factory, expert_factory, progress). Returns ``out``.
+    noise, perturb, perturb_steps, max_attempts, compression, env_factory, expert_factory, driver,
+    driver_args, handover, progress). Returns ``out``.
     """
     cfg = CollectConfig(task=task, episodes=episodes, out=Path(out), workers=workers, seed=seed,
                         variant=variant, **options)
@@ -680,6 +741,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="advanced: build envs with FUNC(task, variant, **options)")
     parser.add_argument("--expert-factory", default=None, metavar="MODULE:FUNC",
                         help="advanced: build experts with FUNC(env, noise, seed)")
+    parser.add_argument("--driver", default=None, metavar="MODULE:FUNC",
+                        help="DAgger-style collection: FUNC(env, DRIVER_ARGS) acts for the first part of each "
+                             "episode, the expert labels every step and finishes it (`prism dagger` drives with a "
+                             "trained policy)")
+    parser.add_argument("--driver-args", default=None, help="the string passed to the driver factory")
+    parser.add_argument("--handover", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                        help="with --driver: the expert takes over at a step drawn uniformly in [LO, HI] x the "
+                             f"task horizon (default {DEFAULT_HANDOVER[0]} {DEFAULT_HANDOVER[1]})")
     parser.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
 
 
@@ -693,7 +762,8 @@ def run(args: argparse.Namespace) -> int:
                       max_attempts=args.max_attempts,
                       compression=None if args.compression == "none" else args.compression,
                       env_factory=args.env_factory, expert_factory=args.expert_factory,
-                      progress=not args.quiet)
+                      driver=args.driver, driver_args=args.driver_args,
+                      handover=tuple(args.handover) if args.handover else None, progress=not args.quiet)
     except CollectionError as e:
         print(f"remembench collect: error: {e}", file=sys.stderr)
         return 2

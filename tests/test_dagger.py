@@ -1,0 +1,63 @@
+"""`prism dagger`: a trained policy drives a real ReMemBench episode, the expert labels and finishes it.
+
+One tiny PRISM trained for a few steps on three real RetrieveFruit demos drives the first steps of a
+real lite episode; the file it writes trains again beside the expert demos (``data.extra_paths``).
+"""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from _policy_helpers import tiny_training_run
+from prism.dagger import PolicyDriver, collect_dagger, make_driver
+from prism.data.hdf5 import DemoFile
+from prism.evaluate import EvaluationError
+from remembench.collect import CollectionError
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(retrievefruit_demos, tmp_path_factory):
+    policy_dir, _ = tiny_training_run(tmp_path_factory.mktemp("dagger_runs"), retrievefruit_demos, model={}, data={})
+    return policy_dir
+
+
+def test_the_policy_drives_then_the_expert_finishes_and_the_file_trains(tiny_policy, retrievefruit_demos, tmp_path):
+    out = collect_dagger(tiny_policy, "RetrieveFruit", 1, tmp_path / "dagger.hdf5", seed=2, handover=(0.05, 0.1),
+                         perturb=0.15, progress=False)
+    DemoFile(out).validate()
+    with h5py.File(out, "r") as f:
+        g = f["data/demo_0"]
+        labels, executed = g["actions"][()], g["executed_actions"][()]
+        meta = json.loads(g.attrs["ep_meta"])
+        assert g["obs/robot0_agentview_center_image"].shape[1:] == (32, 32, 3), "the policy's camera size"
+    k = meta["handover_step"]
+    assert meta["success"] and meta["driver"] == "prism.dagger:make_driver"
+    assert 21 <= k <= 42 < len(labels), "handover within 5-10 % of the 420-step horizon, the expert finishes"
+    assert json.loads(meta["driver_args"])["checkpoint"] == str(tiny_policy.resolve())
+    # before K the policy's actions ran, not the expert's labels; after K the (perturbed) expert's
+    assert np.abs(executed[:k] - labels[:k]).max() > 0.05
+    np.testing.assert_array_equal(executed[k:, 3:], labels[k:, 3:])
+    # the policy acts as in evaluation: one chunk every memory_stride (2) steps, replayed step by step
+    driver = make_driver(None, meta["driver_args"])
+    assert isinstance(driver, PolicyDriver) and driver.agent.stride == 2
+    # expert demos and policy-then-expert episodes train together
+    policy_dir, rows = tiny_training_run(tmp_path / "runs", retrievefruit_demos, model={},
+                                         data={"extra_paths": [str(out)], "val_demos": 0})
+    assert (policy_dir / "model.safetensors").exists() and np.isfinite(rows[-1]["loss"])
+
+
+def test_bad_input_is_refused_before_any_episode(tiny_policy, tmp_path):
+    with pytest.raises(EvaluationError, match="was trained on"):
+        collect_dagger(tiny_policy, "CookMeat", 1, tmp_path / "a.hdf5", progress=False)
+    with pytest.raises(CollectionError, match="handover"):
+        collect_dagger(tiny_policy, "RetrieveFruit", 1, tmp_path / "b.hdf5", handover=(0.9, 0.1), progress=False)
+    with pytest.raises((EvaluationError, FileNotFoundError)):
+        collect_dagger(tmp_path / "no_such_policy", "RetrieveFruit", 1, tmp_path / "c.hdf5", progress=False)
+    assert not (tmp_path / "a.hdf5").exists() and not (tmp_path / "b.hdf5.parts").exists()
+    stale = json.dumps({"checkpoint": str(tiny_policy), "weights_sha256": "0" * 64})
+    with pytest.raises(EvaluationError, match="changed since this collection started"):
+        make_driver(None, stale)
