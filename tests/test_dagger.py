@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from _policy_helpers import tiny_training_run
-from prism.dagger import PolicyDriver, collect_dagger, make_driver
+from prism.dagger import PolicyDriver, collect_dagger, dagger_summary, make_driver
 from prism.data.hdf5 import DemoFile
 from prism.evaluate import EvaluationError
 from remembench.collect import CollectionError
@@ -41,6 +41,12 @@ def test_the_policy_drives_then_the_expert_finishes_and_the_file_trains(tiny_pol
     # before K the policy's actions ran, not the expert's labels; after K the (perturbed) expert's
     assert np.abs(executed[:k] - labels[:k]).max() > 0.05
     np.testing.assert_array_equal(executed[k:, 3:], labels[k:, 3:])
+    summary = dagger_summary(out)
+    assert summary["episodes"] == 1 and summary["handover_range"] == [k, k] and summary["policy_finished"] == 0
+    assert summary["failed_attempts"] == meta["attempt"]
+    assert summary["policy_step_share"] == pytest.approx(k / len(labels))
+    with pytest.raises(ValueError, match="not collected with a driver"):
+        dagger_summary(retrievefruit_demos)
     # the policy acts as in evaluation: one chunk every memory_stride (2) steps, replayed step by step
     driver = make_driver(None, meta["driver_args"])
     assert isinstance(driver, PolicyDriver) and driver.agent.stride == 2

@@ -87,6 +87,29 @@ def collect_dagger(checkpoint: str | Path, task: str, episodes: int, out: str | 
                    **env_options, **options)
 
 
+def dagger_summary(path: str | Path) -> dict:
+    """What a policy-then-expert file holds: episodes, the attempts the expert could not finish (its
+    failed seeds), and how much of the kept episodes the policy drove (handover steps, step share)."""
+    import h5py
+    import numpy as np
+
+    handovers, lengths, failed = [], [], 0
+    with h5py.File(path, "r") as f:
+        for name in f["data"]:
+            meta = json.loads(f["data"][name].attrs["ep_meta"])
+            if "handover_step" not in meta:
+                raise ValueError(f"{path}: {name} was not collected with a driver (no handover_step in its ep_meta)")
+            n = int(f["data"][name]["actions"].shape[0])
+            handovers.append(min(int(meta["handover_step"]), n))
+            lengths.append(n)
+            failed += int(meta.get("attempt", 0))
+    h = np.asarray(handovers)
+    return {"episodes": len(lengths), "failed_attempts": failed,
+            "policy_finished": int(sum(k >= n for k, n in zip(handovers, lengths))),
+            "handover_median": float(np.median(h)), "handover_range": [int(h.min()), int(h.max())],
+            "policy_step_share": float(h.sum() / max(1, sum(lengths))), "median_length": float(np.median(lengths))}
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("checkpoint", help="policy folder (or run folder) written by `prism train`")
     p.add_argument("--task", required=True, help="ReMemBench task the policy was trained on")
@@ -127,5 +150,9 @@ def run(args: argparse.Namespace) -> int:
         print("prism dagger: interrupted; finished episodes are kept, rerun the same command to resume",
               file=sys.stderr)
         return 130
-    print(f"{args.episodes} policy-then-expert episodes of {args.task}-{args.variant} in {out}")
+    s = dagger_summary(out)
+    print(f"{s['episodes']} policy-then-expert episodes of {args.task}-{args.variant} in {out}: the policy drove "
+          f"{100 * s['policy_step_share']:.0f} % of their steps (handover median {s['handover_median']:.0f}, range "
+          f"{s['handover_range'][0]}-{s['handover_range'][1]}; {s['policy_finished']} finished by the policy alone), "
+          f"{s['failed_attempts']} attempts discarded because the episode did not end in success")
     return 0
