@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -31,18 +32,27 @@ from prism.evaluation.runner import eval_seed_of  # noqa: E402
 
 
 def load_trials(patterns: list[str], task: str) -> list[dict]:
-    """Every finished trial of ``task`` in the files the patterns name (a trial seed once)."""
+    """Every finished trial of ``task`` in the files the patterns name (a trial seed once: reports of one
+    policy may overlap). The same trial seed run by two policies (two training seeds) is refused: it
+    would be counted once, for whichever file came first."""
     trials: dict[int, dict] = {}
+    policy_of: dict[int, tuple[str, Path]] = {}
     for pattern in patterns:
         path = Path(pattern.format(task=task))
         if not path.is_file():
             raise SystemExit(f"error: {path} not found (pattern {pattern!r}, task {task})")
-        tasks = json.loads(path.read_text()).get("tasks", {})
+        data = json.loads(path.read_text())
+        tasks, checkpoint = data.get("tasks", {}), os.path.normpath(str(data.get("checkpoint", "")))
         if task not in tasks:
             raise SystemExit(f"error: {path} has no evaluation of {task} (it has {sorted(tasks)})")
         for trial in tasks[task]["per_trial"]:
             if trial.get("error") is None:
-                trials.setdefault(int(trial["seed"]), trial)
+                seed = int(trial["seed"])
+                earlier = policy_of.setdefault(seed, (checkpoint, path))
+                if earlier[0] != checkpoint:
+                    raise SystemExit(f"error: trial seed {seed} of {task} was run by two policies ({earlier[0]} in "
+                                     f"{earlier[1]}, {checkpoint} in {path}); compare one training seed at a time")
+                trials.setdefault(seed, trial)
     return list(trials.values())
 
 
@@ -89,7 +99,8 @@ def plot(result: dict, tasks: list[str], labels: dict[str, str], seed_names: dic
     import matplotlib.pyplot as plt
     import numpy as np
 
-    names = [n for n in result if n != "pooled"] or ["pooled"]
+    # the evaluation seeds both sides ran on every task (one side may have more)
+    names = [n for n in result if n != "pooled" and all(t in result[n] for t in tasks)] or ["pooled"]
     fig, axes = plt.subplots(1, len(names), figsize=(6 * len(names), 4), sharey=True, squeeze=False)
     for ax, name in zip(axes[0], names):
         rows = result[name]

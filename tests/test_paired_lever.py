@@ -11,7 +11,8 @@ from _benchmark_helpers import load_benchmark
 from prism.evaluation.runner import RolloutConfig
 
 
-def _report(path: Path, task: str, eval_seeds: tuple[int, ...], wins: dict[int, list[int]], memory_errors=()) -> None:
+def _report(path: Path, task: str, eval_seeds: tuple[int, ...], wins: dict[int, list[int]], memory_errors=(),
+            checkpoint: str | None = None) -> None:
     """An evaluation of ``task`` on ``eval_seeds`` (10 trials each); ``wins[s]``: which trials succeed."""
     per_trial = []
     for s in eval_seeds:
@@ -20,7 +21,8 @@ def _report(path: Path, task: str, eval_seeds: tuple[int, ...], wins: dict[int, 
             per_trial.append({"seed": seed, "success": ok, "error": None, "reached_decision": True,
                               "memory_error": (not ok) and i in memory_errors})
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"tasks": {task: {"per_trial": per_trial}}}))
+    path.write_text(json.dumps({"tasks": {task: {"per_trial": per_trial}},
+                                **({"checkpoint": checkpoint} if checkpoint else {})}))
 
 
 def test_a_grid_on_two_seeds_lines_up_with_one_report_per_seed(tmp_path):
@@ -59,3 +61,18 @@ def test_a_missing_file_or_task_is_named(tmp_path):
     with pytest.raises(SystemExit, match=r"has no evaluation of B"):
         script.main(["--tasks", "B", "--base", str(tmp_path / "A.json"), "--new", str(tmp_path / "A.json"),
                      "--json", str(tmp_path / "o.json")])
+
+
+def test_two_policies_on_the_same_trial_seeds_are_refused(tmp_path):
+    """Reports of one policy may overlap (counted once); two training seeds' reports cannot be pooled."""
+    script = load_benchmark("paired_lever")
+    _report(tmp_path / "seed0.json", "A", (0,), {0: [0]}, checkpoint="runs/A-seed0/policy")
+    _report(tmp_path / "seed0_again.json", "A", (0, 1), {0: [0]}, checkpoint="./runs/A-seed0/policy")
+    _report(tmp_path / "seed1.json", "A", (0,), {0: [1]}, checkpoint="runs/A-seed1/policy")
+    out = tmp_path / "o.json"
+    assert script.main(["--tasks", "A", "--base", str(tmp_path / "seed0.json"), str(tmp_path / "seed0_again.json"),
+                        "--new", str(tmp_path / "seed1.json"), "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["evaluations"]["pooled"]["A"]["base"]["trials"] == 20
+    with pytest.raises(SystemExit, match=r"trial seed \d+ of A was run by two policies"):
+        script.main(["--tasks", "A", "--base", str(tmp_path / "seed0.json"), str(tmp_path / "seed1.json"),
+                     "--new", str(tmp_path / "seed1.json"), "--json", str(out)])
