@@ -11,10 +11,12 @@ import json
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from _policy_helpers import tiny_training_run
 from prism.dagger import PolicyDriver, collect_dagger, dagger_summary, make_driver
 from prism.data.hdf5 import DemoFile
+from prism.data.sampler import HistoryDataset
 from prism.evaluate import EvaluationError
 from remembench.collect import CollectionError
 
@@ -50,9 +52,27 @@ def test_the_policy_drives_then_the_expert_finishes_and_the_file_trains(tiny_pol
     # the policy acts as in evaluation: one chunk every memory_stride (2) steps, replayed step by step
     driver = make_driver(None, meta["driver_args"])
     assert isinstance(driver, PolicyDriver) and driver.agent.stride == 2
+    # HG-DAgger's rule: only the steps from the handover on are targets; the policy's steps are context
+    kw = dict(encoder_id="patch4", memory_steps=4, memory_stride=2, chunk_size=3, text_dim=32, windows="cover")
+    masked = HistoryDataset(out, supervise_from_handover=True, **kw)
+    plain = HistoryDataset(out, **kw)
+    checked = 0
+    for i in range(len(masked)):
+        _, t = masked.window(i)
+        steps = plain.memory_steps_of(t)[:, None] + np.arange(3)[None]
+        a, b = masked[i]["action_is_pad"].numpy(), plain[i]["action_is_pad"].numpy()
+        np.testing.assert_array_equal(a, b | (steps < k))
+        checked += int((steps < k).any() and (steps >= k).any())
+    assert checked > 0, "some windows straddle the handover"
+    expert_kw = dict(kw, windows="every-step")
+    e_masked, e_plain = HistoryDataset(retrievefruit_demos, supervise_from_handover=True, **expert_kw), \
+        HistoryDataset(retrievefruit_demos, **expert_kw)
+    for i in (0, len(e_plain) // 2, len(e_plain) - 1):  # expert demos: no handover, every step supervised
+        assert torch.equal(e_masked[i]["action_is_pad"], e_plain[i]["action_is_pad"])
     # expert demos and policy-then-expert episodes train together
     policy_dir, rows = tiny_training_run(tmp_path / "runs", retrievefruit_demos, model={},
-                                         data={"extra_paths": [str(out)], "val_demos": 0})
+                                         data={"extra_paths": [str(out)], "val_demos": 0,
+                                               "supervise_from_handover": True})
     assert (policy_dir / "model.safetensors").exists() and np.isfinite(rows[-1]["loss"])
 
 

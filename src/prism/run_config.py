@@ -164,6 +164,10 @@ class DataConfig:
     # give each window its episode's last proprio state for the hindsight loss model.final_state_weight
     # (read from the demonstration itself: any dataset with state keys has it)
     final_states: bool = False
+    # with DAgger-style files (prism dagger): supervise only the steps from each episode's handover on, where
+    # the expert acted (HG-DAgger); the policy's steps before it stay in memory as context. Expert demos
+    # (no handover step) are supervised throughout
+    supervise_from_handover: bool = False
 
     def __post_init__(self) -> None:
         _check(isinstance(self.path, str), f"data.path must be a string, got {self.path!r}")
@@ -208,7 +212,8 @@ class DataConfig:
                     **({"cache_dir": self.cache_dir} if self.cache_dir is not None else {}),
                     **({"rebuild_cache": True} if self.rebuild_cache else {}),
                     **({"memory_labels": True} if self.memory_labels else {}),
-                    **({"final_states": True} if self.final_states else {}))
+                    **({"final_states": True} if self.final_states else {}),
+                    **({"supervise_from_handover": True} if self.supervise_from_handover else {}))
 
 
 @dataclass

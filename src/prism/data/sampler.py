@@ -117,6 +117,10 @@ class HistoryDataset(Dataset):
     ``ep_meta['memory_class']``) to every item, for PolicyConfig.memory_label_weight: a privileged
     diagnostic label, never an observation. ``final_states`` adds ``final_state`` (the episode's last
     proprio state, as ``observation.state`` holds it) for PolicyConfig.final_state_weight.
+    ``supervise_from_handover`` supervises only the control steps from each episode's
+    ``ep_meta['handover_step']`` on (``prism dagger`` episodes: where the expert acted, HG-DAgger's
+    rule); the driver's steps stay in memory as context, their targets marked ``action_is_pad``.
+    Episodes without a handover step (expert demonstrations) are supervised throughout.
     """
 
     def __init__(self, path: str | Path, *, encoder_id: str | None = None, memory_steps: int,
@@ -124,7 +128,7 @@ class HistoryDataset(Dataset):
                  cameras: list[str] | None = None, text_dim: int = 384, in_memory: bool = False,
                  window_stride: int = 1, windows: str = "every-step", cache_dir: str | Path | None = None,
                  rebuild_cache: bool = False, text_encoder: str | None = None, demos: list[str] | None = None,
-                 memory_labels: bool = False, final_states: bool = False):
+                 memory_labels: bool = False, final_states: bool = False, supervise_from_handover: bool = False):
         self.path = Path(path)
         self.encoder_id = encoder_id
         self.memory_steps = _positive_int("memory_steps", memory_steps)
@@ -170,6 +174,9 @@ class HistoryDataset(Dataset):
                 raise ValueError(f"{self.path}: final_states needs proprio state keys (the episode's last state is "
                                  "the target), but state_keys selects none")
             self.final_states = bool(final_states)
+            # first supervised control step per demo (0: every step)
+            self._supervised_from = (np.array([int(f.ep_meta(d).get("handover_step", 0)) for d in self.demo_keys],
+                                              dtype=np.int64) if supervise_from_handover else None)
             dataset_hash = f.content_hash() if encoder_id is not None else None
             self._image_shape = None
             if encoder_id is None and self.cameras:
@@ -350,6 +357,8 @@ class HistoryDataset(Dataset):
 
         chunk = tj[:, None] + np.arange(H)[None]                       # (T, H) control steps
         action_is_pad = (chunk >= n) | state_is_pad[:, None]
+        if self._supervised_from is not None:  # the driver's steps: context, not targets
+            action_is_pad |= chunk < self._supervised_from[d]
         action = self._actions[off + np.clip(chunk, 0, n - 1)]          # repeats the last action at the end
         action[state_is_pad] = 0.0
 
