@@ -81,10 +81,9 @@ def collect_dagger(checkpoint: str | Path, task: str, episodes: int, out: str | 
     ckpt.check_layout(task, variant, size)
     driver_args = json.dumps({"checkpoint": str(ckpt.path.resolve()), "threads": int(threads),
                               "weights_sha256": ckpt.fingerprint()}, sort_keys=True)
-    env_options = {"object_coords": True} if ckpt.adapter.object_coords else {}
     return collect(task, episodes, out, workers=workers, seed=seed, variant=variant, camera_size=size,
                    perturb=perturb, driver=DRIVER, driver_args=driver_args, handover=handover,
-                   **env_options, **options)
+                   **ckpt.env_options(), **options)
 
 
 def dagger_summary(path: str | Path) -> dict:
@@ -111,6 +110,8 @@ def dagger_summary(path: str | Path) -> dict:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from remembench.collect import DEFAULT_HANDOVER
+
     p.add_argument("checkpoint", help="policy folder (or run folder) written by `prism train`")
     p.add_argument("--task", required=True, help="ReMemBench task the policy was trained on")
     p.add_argument("--episodes", "-n", type=int, required=True, help="number of successful episodes to keep")
@@ -120,7 +121,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variant", default="lite", choices=("lite", "full"))
     p.add_argument("--handover", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                    help="the expert takes over at a step drawn uniformly in [LO, HI] x the task horizon "
-                        "(default 0.2 0.8)")
+                        f"(default {DEFAULT_HANDOVER[0]} {DEFAULT_HANDOVER[1]})")
     p.add_argument("--perturb", type=float, default=0.0,
                    help="DART-style execution noise while the expert acts (as `remembench collect --perturb`)")
     p.add_argument("--camera-size", type=int, default=None,
