@@ -203,3 +203,30 @@ class NaNDriver(FakeDriver):
 
 def make_nan_driver(env, driver_args: str | None = None) -> NaNDriver:
     return NaNDriver(env, driver_args)
+
+
+REPLAN_MARK = 0.5  # action[9] of a re-planned FakeExpert: tells the test which plan labelled a step
+
+
+class ReplanningFakeExpert(FakeExpert):
+    """A FakeExpert that can take an episode over (``REPLANS``): after ``replan`` it marks its actions."""
+
+    REPLANS = True
+
+    def reset(self, obs, info) -> None:
+        super().reset(obs, info)
+        self.replanned_at: int | None = None
+
+    def replan(self, obs, info) -> None:
+        assert self.replanned_at is None, "replan is called once, at the handover"
+        self.replanned_at = self.env.t
+
+    def act(self, obs, info) -> np.ndarray:
+        action = super().act(obs, info)
+        if self.replanned_at is not None:
+            action[9] = REPLAN_MARK
+        return action
+
+
+def make_replanning_expert(env, noise: float = 0.0, seed: int | None = None) -> ReplanningFakeExpert:
+    return ReplanningFakeExpert(env, noise=noise, seed=seed)

@@ -225,6 +225,39 @@ def test_driver_settings_are_checked(tmp_path):
         fake_collect(tmp_path / "nan.hdf5", 1, driver="_collect_helpers:make_nan_driver")
 
 
+def test_replan_hands_over_to_a_re_planned_expert_at_k(tmp_path):
+    """--replan: the expert's replan() runs once, at the handover step; the labels from K on come from the
+    re-planned expert, the ones before K from the plan that ran beside the driver."""
+    from _collect_helpers import REPLAN_MARK
+
+    kw = dict(seed=4, driver="_collect_helpers:make_fake_driver", driver_args="0.3", handover=(0.1, 0.3),
+              replan=True, expert_factory="_collect_helpers:make_replanning_expert")
+    out = fake_collect(tmp_path / "replan.hdf5", 3, **kw)
+    taken_over = 0
+    with h5py.File(out, "r") as f:
+        for d in f["data"]:
+            g = f["data"][d]
+            labels, executed = g["actions"][()], g["executed_actions"][()]
+            meta = json.loads(g.attrs["ep_meta"])
+            k = meta["handover_step"]
+            assert meta["replan"] is True
+            taken_over += k < len(labels)
+            np.testing.assert_array_equal(labels[:k, 9], 0.0)
+            np.testing.assert_array_equal(labels[k:, 9], REPLAN_MARK)
+            np.testing.assert_array_equal(executed[k:], labels[k:])
+    assert taken_over >= 1, "with these seeds the expert takes over some episodes"
+    with pytest.raises(CollectionError, match=r"replan: True there vs False now"):
+        fake_collect(out, 3, **{**kw, "replan": False})
+    # an expert without replan() is refused before any episode is kept, with what to do
+    with pytest.raises(CollectionError, match="cannot re-plan from the scene; collect without --replan"):
+        fake_collect(tmp_path / "plain.hdf5", 1, **{**kw, "expert_factory": "_collect_helpers:make_fake_expert"})
+    base = dict(task="Fake", episodes=1, out=tmp_path / "d.hdf5")
+    with pytest.raises(CollectionError, match="only apply with a driver"):
+        CollectConfig(**base, replan=True)
+    with pytest.raises(CollectionError, match="replan must be True or False"):
+        CollectConfig(**base, driver="m:f", replan="yes")
+
+
 # ----------------------------------------------------------------------------- resume
 
 def test_rerun_is_a_noop_and_a_larger_n_extends_the_file(tmp_path):

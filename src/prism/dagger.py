@@ -10,7 +10,10 @@ errors lead it to states no demonstration shows (DAgger's argument). Here each e
 the policy: it acts for the first K control steps (K drawn per episode in ``--handover LO HI`` x the
 task horizon), the expert's plan running beside it all along and taking over at K. Every step's
 recorded action is the expert's, so the file labels the states the policy itself reaches, and the
-episode is kept only if it ends in success. The output is an ordinary demonstration file
+episode is kept only if it ends in success. With ``--replan`` the expert instead re-plans from the
+scene at K (it skips what the policy already did and picks up what it holds: HG-DAgger's
+intervention); its labels before K are then not meant as targets, so train with
+``data.supervise_from_handover=true``. The output is an ordinary demonstration file
 (``remembench collect`` with a driver: resumable, one part file per episode, the same layout), so
 training reads it like any other, alone or beside expert demonstrations (``data.extra_paths``).
 
@@ -66,7 +69,7 @@ def make_driver(env: Any, driver_args: str) -> PolicyDriver:
 def collect_dagger(checkpoint: str | Path, task: str, episodes: int, out: str | Path, *, variant: str = "lite",
                    seed: int = 1, handover: tuple[float, float] | None = None, perturb: float = 0.0,
                    camera_size: int | None = None, workers: int = 1, threads: int = 1,
-                   allow_other_task: bool = False, **options: Any) -> Path:
+                   allow_other_task: bool = False, replan: bool = False, **options: Any) -> Path:
     """Collect ``episodes`` successful policy-then-expert episodes of ``task`` with the policy at
     ``checkpoint`` (checked against the task and its observation layout before any episode runs).
     ``options`` go to :func:`remembench.collect.collect`. Returns ``out``."""
@@ -82,7 +85,7 @@ def collect_dagger(checkpoint: str | Path, task: str, episodes: int, out: str | 
     driver_args = json.dumps({"checkpoint": str(ckpt.path.resolve()), "threads": int(threads),
                               "weights_sha256": ckpt.fingerprint()}, sort_keys=True)
     return collect(task, episodes, out, workers=workers, seed=seed, variant=variant, camera_size=size,
-                   perturb=perturb, driver=DRIVER, driver_args=driver_args, handover=handover,
+                   perturb=perturb, driver=DRIVER, driver_args=driver_args, handover=handover, replan=replan,
                    **ckpt.env_options(), **options)
 
 
@@ -122,6 +125,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--handover", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                    help="the expert takes over at a step drawn uniformly in [LO, HI] x the task horizon "
                         f"(default {DEFAULT_HANDOVER[0]} {DEFAULT_HANDOVER[1]})")
+    p.add_argument("--replan", action="store_true",
+                   help="the expert re-plans from the scene at the handover (skips what the policy did) instead "
+                        "of continuing the plan that ran beside it; train on the file with "
+                        "data.supervise_from_handover=true")
     p.add_argument("--perturb", type=float, default=0.0,
                    help="DART-style execution noise while the expert acts (as `remembench collect --perturb`)")
     p.add_argument("--camera-size", type=int, default=None,
@@ -142,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         out = collect_dagger(args.checkpoint, args.task, args.episodes, args.out, variant=args.variant,
                              seed=args.seed, handover=tuple(args.handover) if args.handover else None,
                              perturb=args.perturb, camera_size=args.camera_size, workers=args.workers,
-                             threads=args.threads, allow_other_task=args.allow_other_task,
+                             threads=args.threads, allow_other_task=args.allow_other_task, replan=args.replan,
                              max_attempts=args.max_attempts, progress=not args.quiet)
     except (CollectionError, EvaluationError, FileNotFoundError, ValueError) as e:
         print(f"prism dagger: error: {e}", file=sys.stderr)
@@ -156,4 +163,6 @@ def run(args: argparse.Namespace) -> int:
           f"{100 * s['policy_step_share']:.0f} % of their steps (handover median {s['handover_median']:.0f}, range "
           f"{s['handover_range'][0]}-{s['handover_range'][1]}; {s['policy_finished']} finished by the policy alone), "
           f"{s['failed_attempts']} attempts discarded because the episode did not end in success")
+    if args.replan:
+        print("the expert re-planned at each handover: train on this file with data.supervise_from_handover=true")
     return 0

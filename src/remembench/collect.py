@@ -25,7 +25,10 @@ DAgger-style collection (--driver)
   drawn per episode seed in ``--handover LO HI`` x the task horizon; the expert runs beside it all
   along (its plan follows the real state) and takes over at K. ``actions`` are the expert's at every
   step: labels for the states the driver led to. Episodes that do not end in success are discarded
-  like failed expert attempts; ``ep_meta['handover_step']`` records K.
+  like failed expert attempts; ``ep_meta['handover_step']`` records K. With --replan the expert
+  instead re-plans from the scene at K (the experts of RetrieveFruit, RetrieveOil,
+  MicrowaveBreadsticks and RelocateBowls can): it skips what the driver already did and picks up
+  what it holds; train on such files from the handover on (data.supervise_from_handover=true).
 
 Seeds
   Episode i (0-based) tries env seeds ``episode_seed(S, i, attempt)`` for attempt = 0, 1, ...
@@ -70,10 +73,10 @@ PART_PATTERN = re.compile(r"^episode_(\d+)\.hdf5$")
 # Settings that decide what episode i contains: a resume must use the same ones.
 RESUME_KEYS = ("task", "variant", "seed", "camera_size", "render", "horizon", "noise",
                "max_steps", "env_factory", "expert_factory", "object_coords", "perturb", "perturb_steps",
-               "driver", "driver_args", "handover")
+               "driver", "driver_args", "handover", "replan")
 # what files written before a setting existed were collected with
 RESUME_DEFAULTS = {"object_coords": False, "perturb": 0.0, "perturb_steps": 10.0, "driver": None,
-                   "driver_args": None, "handover": None}
+                   "driver_args": None, "handover": None, "replan": False}
 ARM_TRANSLATION = slice(0, 3)  # PandaOmron BASIC controller: arm dx, dy, dz (docs/interfaces.md section 1)
 
 
@@ -125,9 +128,14 @@ class CollectConfig:
     # [handover[0], handover[1]] x the task horizon, and the expert (with ``perturb``) finishes the
     # episode; ``actions`` holds the expert's action at every step (the label of the states the driver
     # led to), ``executed_actions`` what was executed. Only episodes that end in success are kept.
+    # ``replan``: at the handover the expert re-plans from the scene (``Expert.replan``: it skips what the
+    # driver already did, picks up what it holds) instead of continuing the plan that ran beside the
+    # driver; its labels before the handover stay that plan's, so train on such files with
+    # ``data.supervise_from_handover=true``.
     driver: str | None = None
     driver_args: str | None = None
     handover: tuple[float, float] | None = None
+    replan: bool = False
     max_attempts: int = 20
     max_steps: int = 20_000
     compression: str | None = "lzf"
@@ -157,8 +165,11 @@ class CollectConfig:
         self.perturb, self.perturb_steps = float(self.perturb), float(self.perturb_steps)
         if self.compression not in COMPRESSIONS:
             raise CollectionError(f"compression must be one of {COMPRESSIONS}, got {self.compression!r}")
-        if self.driver is None and (self.driver_args is not None or self.handover is not None):
-            raise CollectionError("driver_args and handover only apply with a driver (DAgger-style collection)")
+        if self.driver is None and (self.driver_args is not None or self.handover is not None or self.replan):
+            raise CollectionError("driver_args, handover and replan only apply with a driver (DAgger-style "
+                                  "collection)")
+        if not isinstance(self.replan, bool):
+            raise CollectionError(f"replan must be True or False, got {self.replan!r}")
         if self.driver is not None:
             if self.handover is None:
                 self.handover = DEFAULT_HANDOVER
@@ -287,6 +298,9 @@ class EpisodeRunner:
         env, unwrapped = self.env, self.env.unwrapped
         obs, info = env.reset(seed=seed)
         expert = self.make_expert(env, self.cfg.noise, seed)
+        if self.cfg.replan and not getattr(expert, "REPLANS", False):
+            raise CollectionError(f"the {self.cfg.task} expert ({type(expert).__name__}) cannot re-plan from the "
+                                  "scene; collect without --replan (its plan then continues beside the driver)")
         expert.reset(obs, info)
         handover = self.handover_step(seed)
         if self.driver is not None:
@@ -301,6 +315,8 @@ class EpisodeRunner:
             states.append(np.asarray(unwrapped.get_state(), dtype=np.float64).ravel())
             for k in keys:
                 frames[k].append(np.asarray(obs[k]))
+            if self.cfg.replan and t == handover and t > 0:  # take over from the scene the driver left
+                expert.replan(obs, info)
             action = np.asarray(expert.act(obs, info), dtype=np.float32)
             if action.shape != self.action_shape:
                 raise CollectionError(f"the expert returned an action of shape {action.shape}; the "
@@ -345,7 +361,7 @@ class EpisodeRunner:
                                   attempt=attempt, expert_noise=cfg.noise, success=True,
                                   **({"perturb": cfg.perturb, "perturb_steps": cfg.perturb_steps}
                                      if cfg.perturb > 0 else {}),
-                                  **({"driver": cfg.driver, "driver_args": cfg.driver_args}
+                                  **({"driver": cfg.driver, "driver_args": cfg.driver_args, "replan": cfg.replan}
                                      if cfg.driver else {}))
             write_episode_file(part_path(parts_dir, index), record, self.env_args,
                                {**cfg.settings(), "episode_index": index}, cfg.compression)
@@ -706,7 +722,7 @@ def collect(task: str, episodes: int, out: str | Path, workers: int = 1, seed: i
 
     ``options`` are the other :class:`CollectConfig` fields (camera_size, render, horizon,
     noise, perturb, perturb_steps, max_attempts, compression, env_factory, expert_factory, driver,
-    driver_args, handover, progress). Returns ``out``.
+    driver_args, handover, replan, progress). Returns ``out``.
     """
     cfg = CollectConfig(task=task, episodes=episodes, out=Path(out), workers=workers, seed=seed,
                         variant=variant, **options)
@@ -749,6 +765,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--handover", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                         help="with --driver: the expert takes over at a step drawn uniformly in [LO, HI] x the "
                              f"task horizon (default {DEFAULT_HANDOVER[0]} {DEFAULT_HANDOVER[1]})")
+    parser.add_argument("--replan", action="store_true",
+                        help="with --driver: at the handover the expert re-plans from the scene (skips what the "
+                             "driver did) instead of continuing its own plan; train with "
+                             "data.supervise_from_handover=true")
     parser.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
 
 
@@ -763,7 +783,8 @@ def run(args: argparse.Namespace) -> int:
                       compression=None if args.compression == "none" else args.compression,
                       env_factory=args.env_factory, expert_factory=args.expert_factory,
                       driver=args.driver, driver_args=args.driver_args,
-                      handover=tuple(args.handover) if args.handover else None, progress=not args.quiet)
+                      handover=tuple(args.handover) if args.handover else None, replan=args.replan,
+                      progress=not args.quiet)
     except CollectionError as e:
         print(f"remembench collect: error: {e}", file=sys.stderr)
         return 2

@@ -5,6 +5,10 @@ expert must remember is stored in ``self.memory`` during the cue window; at a de
 the plan reads it through ``recall()``. The memoryless expert's ``recall()`` returns a guess
 instead (drawn from the task's possible values), so it behaves exactly like the expert except
 where memory matters.
+
+Experts with ``REPLANS = True`` can also take over an episode someone else began (DAgger-style
+collection, ``remembench collect --driver ... --replan``): ``replan()`` drops the running plan and
+``plan_from_scene()`` continues from the scene as it is, skipping what is already done.
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ from remembench.experts.skills import Skills
 
 
 class Expert:
+    REPLANS = False  # True where plan_from_scene() is written
+
     def __init__(self, env, noise: float = 0.0, memoryless: bool = False, seed: int | None = None):
         if noise < 0 or not np.isfinite(noise):
             raise ValueError(f"noise must be a finite number >= 0, got {noise}")
@@ -39,6 +45,7 @@ class Expert:
         self.committed = False
         self.info = info
         self.skills = Skills(self.env, self.rng, self.noise)
+        self.upright = self.skills.target_rot.copy()  # the start orientation (fingers down)
         self._plan = self.plan()
         if np.abs(self.env.base_offset()).max() > 0.01:  # full variants start away: navigate first
             self._plan = itertools.chain(self.skills.drive(), self._plan)
@@ -50,8 +57,29 @@ class Expert:
         except StopIteration:
             return self.skills.hold().astype(np.float32)
 
+    def replan(self, obs, info) -> None:
+        """Take the episode over from whatever state it is in: the next ``act`` continues from the
+        scene (which drawers are open, what is held, what is already in place), not from the plan
+        that ran beside the other agent. The expert's memory is set from the scene's truth."""
+        if not self.REPLANS:
+            raise NotImplementedError(f"{type(self).__name__} cannot re-plan from the scene (REPLANS is False)")
+        self.info = info
+        sk = self.skills
+        self._plan = self.plan_from_scene()
+        base = self.env.base_offset()
+        if np.abs(base).max() > 0.01:  # the base was driven away: raise the arm, drive back to the work pose
+            p = sk.eef_pos()
+            lift = sk.move([p[0], p[1], max(p[2], self.SAFE_Z)], tol=0.03, budget=40)
+            self._plan = itertools.chain(lift, sk.drive(), self._plan)
+
     # --- for subclasses ---
+    SAFE_Z = 1.0  # a height at which the arm clears every fixture (subclasses refine it)
+
     def plan(self) -> Iterator[np.ndarray]:
+        raise NotImplementedError
+
+    def plan_from_scene(self) -> Iterator[np.ndarray]:
+        """The rest of the task from the current scene (for REPLANS experts)."""
         raise NotImplementedError
 
     def remember(self, value) -> None:

@@ -21,6 +21,9 @@ PUSH_BELOW_TOP = 0.025  # fingertips this far below the door's top edge: the han
 class _ObjectSetExpert(Expert):
     """Memory: how many items are still at the source (counted once, in the cue window)."""
 
+    REPLANS = True
+    SAFE_Z = CARRY_Z
+
     def plan(self):
         env, sk = self.env, self.skills
         src = env.SOURCE
@@ -29,38 +32,81 @@ class _ObjectSetExpert(Expert):
             yield sk.hold()
         self.remember(env.remaining())
         while self.memory > 0:
-            names = [n for n in env.items() if env.at_source(n)]
-            if names:
-                target = self.obj_pos(names[0])
-            else:  # a wrong guess: reach for where an item would be (this fails the episode)
-                target = np.array([src[0], src[1], TOP_Z + 0.02])
-            pick_base = env.PICK_BASE_OFFSET[env.variant]
-            if any(pick_base):  # drive closer to the source, arm raised out of the way
-                yield from sk.move(HOME, tol=0.02)
-                yield from sk.drive(pick_base)
-            for _ in range(3):  # the source is in view while picking: a slipped grasp is seen and retried
-                yield from sk.move([target[0], target[1], CARRY_Z], tol=0.02)
-                yield from sk.pick(target, CARRY_Z, approach=0.04)
-                names = [n for n in env.items() if env.at_source(n)]
-                if self.holding() or not names:
-                    break
-                target = self.obj_pos(names[0])
-            if any(pick_base):
-                yield from sk.drive()
-            yield from self.put_inside(env.moved())
+            yield from self.carry_one()
             self.memory -= 1  # one fewer at the source (counted, not seen: the source is out of view)
-            yield from sk.move(HOME, tol=0.006)
-            for _ in range(40):  # come to rest at home: the decision
-                if env.decision_step():
-                    break
-                yield sk.hold(HOME)
-            for _ in range(DECISION_PAUSE):
-                yield sk.hold(HOME)
+            yield from self.rest_at_home()
             self.memory = self.recall()
         yield from self.close_door()
 
-    def put_inside(self, k: int):
-        """Carry the held item in through the open front to slot k, put it down, back out."""
+    def carry_one(self):
+        """Pick one item from the source (retrying a slipped grasp) and put it in the next free slot."""
+        env, sk = self.env, self.skills
+        src = env.SOURCE
+        names = [n for n in env.items() if env.at_source(n)]
+        if names:
+            target = self.obj_pos(names[0])
+        else:  # a wrong guess: reach for where an item would be (this fails the episode)
+            target = np.array([src[0], src[1], TOP_Z + 0.02])
+        pick_base = env.PICK_BASE_OFFSET[env.variant]
+        if any(pick_base):  # drive closer to the source, arm raised out of the way
+            yield from sk.move(HOME, tol=0.02)
+            yield from sk.drive(pick_base)
+        for _ in range(3):  # the source is in view while picking: a slipped grasp is seen and retried
+            yield from sk.move([target[0], target[1], CARRY_Z], tol=0.02)
+            yield from sk.pick(target, CARRY_Z, approach=0.04)
+            names = [n for n in env.items() if env.at_source(n)]
+            if self.holding() or not names:
+                break
+            target = self.obj_pos(names[0])
+        if any(pick_base):
+            yield from sk.drive()
+        yield from self.put_inside(env.moved())
+
+    def rest_at_home(self):
+        env, sk = self.env, self.skills
+        yield from sk.move(HOME, tol=0.006)
+        for _ in range(40):  # come to rest at home: the decision
+            if env.decision_step():
+                break
+            yield sk.hold(HOME)
+        for _ in range(DECISION_PAUSE):
+            yield sk.hold(HOME)
+
+    def plan_from_scene(self):
+        """Take over mid-episode: a hand inside the container puts down what it holds and backs out the
+        front; then carry what is held, and whatever is still at the source, inside; then close the door."""
+        env, sk = self.env, self.skills
+        box = env.container
+        holding = self.holding()
+        sk.gripper = GRIPPER_CLOSED if holding else GRIPPER_OPEN
+        p = sk.eef_pos()
+        if box.contains(p):
+            sk.target_rot = sk.eef_rot()  # turn nothing inside: the hand has a few cm to spare
+            if holding:
+                z_put = env.floor_z + self.held_half_height() + 0.004
+                yield from sk.move([p[0], p[1], z_put], tol=0.006, budget=30, max_speed=0.3)
+                yield from sk.set_gripper(GRIPPER_OPEN, steps=8)
+            front = box.front_point(box.to_local(p)[1], IN_FRONT)
+            yield from self.move_straight([front[0], front[1], sk.eef_pos()[2] + 0.01], final_tol=0.02)
+            sk.target_rot = self.upright.copy()
+        elif p[2] < CARRY_Z - 0.06:
+            yield from sk.move([p[0], p[1], CARRY_Z - 0.04], tol=0.02, budget=40)
+        self.remember(env.remaining())
+        while True:
+            if self.holding():  # from where the hand is (under way to the container, perhaps)
+                near = env.near_source(sk.eef_pos(), env.SOURCE_RADIUS + 0.1)
+                yield from self.put_inside(env.moved(), from_source=near)
+            elif env.remaining() > 0:
+                yield from self.carry_one()
+            else:
+                break
+            self.remember(env.remaining())
+            yield from self.rest_at_home()
+        yield from self.close_door()
+
+    def put_inside(self, k: int, from_source: bool = True):
+        """Carry the held item in through the open front to slot k, put it down, back out
+        (``from_source``: the hand starts at the source, in its far corner)."""
         env, sk = self.env, self.skills
         box = env.container
         y_local = env.slot_local(k)[1]
@@ -70,7 +116,8 @@ class _ObjectSetExpert(Expert):
         front = box.front_point(y_local, IN_FRONT)
         # out of the far corner of the source first (the arm is stretched there), then turn the hand square to the
         # container (it is 21 cm wide across the fingers) while carrying
-        yield from sk.move([0.52, 0.25, CARRY_Z - 0.04], tol=0.04, max_speed=0.8)
+        if from_source:
+            yield from sk.move([0.52, 0.25, CARRY_Z - 0.04], tol=0.04, max_speed=0.8)
         upright = sk.target_rot.copy()
         c, s = np.cos(box.yaw), np.sin(box.yaw)
         sk.target_rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ upright

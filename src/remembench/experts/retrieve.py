@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from remembench.experts.base import Expert
-from remembench.experts.skills import GRIPPER_CLOSED
+from remembench.experts.skills import GRIPPER_CLOSED, GRIPPER_OPEN
 from remembench.tasks.layout import TOP_Z
 
 CARRY_Z = TOP_Z + 0.17  # above the drawer unit's top (0.105 m high)
@@ -13,6 +13,9 @@ DECISION_PAUSE = 12  # a short still look at the closed drawers before acting on
 
 
 class _DrawerExpert(Expert):
+    REPLANS = True
+    SAFE_Z = CARRY_Z
+
     def close_drawer(self, i: int):
         """Push drawer i shut by its handle."""
         env, sk = self.env, self.skills
@@ -41,10 +44,11 @@ class _DrawerExpert(Expert):
                            until=lambda: dr.opening(env.sim, i) > env.OPEN - 0.008)
         yield from sk.move(sk.eef_pos() + [0, 0, 0.06], tol=0.02)
 
-    def close_all(self):
+    def close_all(self, skip_closed: bool = False):
         # always the same order, so the arm ends in the same pose whatever the memory value
         for i in range(self.env.drawers.num_drawers):
-            yield from self.close_drawer(i)
+            if not (skip_closed and self.env.drawers.opening(self.env.sim, i) < 0.002):
+                yield from self.close_drawer(i)
         env = self.env
         yield from self.skills.move([0.50, 0.13, CARRY_Z - 0.05], tol=0.01)  # park: the same pose every time
         while env.closed_at is None or env.t - env.closed_at < env.hold_steps + 2:  # full: the stated wait
@@ -66,18 +70,62 @@ class _DrawerExpert(Expert):
         yield from self.open_drawer(drawer)
         return drawer
 
+    def plan_from_scene(self):
+        """Take over mid-episode: lift clear, close what is open (before the drawers were all shut once:
+        all of them, then wait for the decision; after: the wrong ones), open the item's drawer if it is
+        not open, and finish the task (``fetch``)."""
+        env, sk = self.env, self.skills
+        holding = env.gripper_holding(env.item)
+        seen_in = env.item_drawer(env.item)
+        self.remember(env.spec.params["drawer"] if seen_in is None else seen_in)
+        sk.gripper = GRIPPER_CLOSED if holding else GRIPPER_OPEN
+        sk.target_rot = self.upright.copy()
+        p = sk.eef_pos()
+        if p[2] < CARRY_Z - 0.02:  # straight up first: the drawers slide in x, so nothing is above the hand
+            yield from sk.move([p[0], p[1], CARRY_Z], tol=0.02, budget=40)
+        front = env.drawers.center[0] - env.drawers.inner_depth / 2 - 0.06
+        if sk.eef_pos()[0] > front:  # over the drawer unit: come forward before going down anywhere
+            yield from sk.move([front - 0.02, sk.eef_pos()[1], CARRY_Z], tol=0.02, budget=40)
+        if not holding:
+            if env.closed_at is None:  # the drawers have not all been shut yet: that comes first
+                yield from self.close_all(skip_closed=True)
+                while not env.decision_step():
+                    yield sk.hold()
+                for _ in range(DECISION_PAUSE):
+                    yield sk.hold()
+            else:
+                for i in range(env.drawers.num_drawers):
+                    if i != self.memory and env.drawers.opening(env.sim, i) > 0.002:
+                        yield from self.close_drawer(i)
+                while env.all_closed() and env.t - env.closed_at < env.hold_steps + 2:  # full: the stated wait
+                    yield sk.hold()
+            drawer = self.recall()
+            if env.drawers.opening(env.sim, drawer) < env.OPEN - 0.02:
+                yield from self.open_drawer(drawer)
+        yield from self.fetch(self.memory, holding)
+
+    def fetch(self, drawer: int, holding: bool = False):
+        raise NotImplementedError
+
+    def pick_from(self, drawer: int, names):
+        """Pick the first of ``names`` lying in ``drawer`` (its middle if none: the memoryless expert may find it empty)."""
+        env = self.env
+        inside = [n for n in names if env.drawers.contains(env.sim, drawer, self.obj_pos(n))]
+        target = self.obj_pos(inside[0]) if inside else env.drawers.inside_pos(env.sim, drawer) + [0, 0, 0.02]
+        yield from self.skills.pick(target, CARRY_Z)
+
 
 class RetrieveFruitExpert(_DrawerExpert):
     """Memory: the drawer the fruit was seen in."""
 
     def plan(self):
-        env, sk = self.env, self.skills
         drawer = yield from self.recall_and_open()
-        # pick whatever is in that drawer (the memoryless expert may find it empty)
-        c = env.drawers.inside_pos(env.sim, drawer)
-        p = self.obj_pos(env.item)
-        target = p if env.drawers.contains(env.sim, drawer, p) else c + [0, 0, 0.02]
-        yield from sk.pick(target, CARRY_Z)
+        yield from self.fetch(drawer)
+
+    def fetch(self, drawer: int, holding: bool = False):
+        env, sk = self.env, self.skills
+        if not holding:
+            yield from self.pick_from(drawer, [env.item])
         s = env.sink
         yield from sk.move([s.center[0], s.center[1], CARRY_Z], tol=0.02)
         # the hand is wider than the small sink: let go just below the counter top, the item drops in
@@ -88,12 +136,12 @@ class RetrieveOilExpert(_DrawerExpert):
     """Memory: the drawer that holds the named bottle."""
 
     def plan(self):
-        env, sk = self.env, self.skills
         drawer = yield from self.recall_and_open()
-        c = env.drawers.inside_pos(env.sim, drawer)
-        # take out whatever lies in that drawer: the memoryless expert may bring the wrong bottle
-        names = [n for n in env.objects if env.drawers.contains(env.sim, drawer, self.obj_pos(n))]
-        target = self.obj_pos(names[0]) if names else c + [0, 0, 0.02]
-        yield from sk.pick(target, CARRY_Z)
+        yield from self.fetch(drawer)
+
+    def fetch(self, drawer: int, holding: bool = False):
+        env, sk = self.env, self.skills
+        if not holding:  # take out whatever lies in that drawer: the memoryless expert may bring the wrong bottle
+            yield from self.pick_from(drawer, list(env.objects))
         for _ in range(10):
             yield sk.hold()
