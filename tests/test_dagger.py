@@ -76,6 +76,21 @@ def test_the_policy_drives_then_the_expert_finishes_and_the_file_trains(tiny_pol
     assert (policy_dir / "model.safetensors").exists() and np.isfinite(rows[-1]["loss"])
 
 
+def test_replan_has_the_expert_take_over_from_the_scene(tiny_policy, tmp_path):
+    """--replan: the expert re-plans at the handover (recorded), the episode still ends in success, and
+    the file keeps the same layout; a task whose expert cannot re-plan is refused before any episode."""
+    out = collect_dagger(tiny_policy, "RetrieveFruit", 1, tmp_path / "replan.hdf5", seed=2, handover=(0.1, 0.12),
+                         replan=True, progress=False)
+    DemoFile(out).validate()
+    with h5py.File(out, "r") as f:
+        meta = json.loads(f["data/demo_0"].attrs["ep_meta"])
+        n = f["data/demo_0/actions"].shape[0]
+    assert meta["success"] and meta["replan"] is True and 42 <= meta["handover_step"] < n
+    with pytest.raises(CollectionError, match="cannot re-plan from the scene"):
+        collect_dagger(tiny_policy, "CookMeat", 1, tmp_path / "cook.hdf5", replan=True, allow_other_task=True,
+                       progress=False)
+
+
 def test_bad_input_is_refused_before_any_episode(tiny_policy, tmp_path):
     with pytest.raises(EvaluationError, match="was trained on"):
         collect_dagger(tiny_policy, "CookMeat", 1, tmp_path / "a.hdf5", progress=False)
