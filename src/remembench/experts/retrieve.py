@@ -10,6 +10,7 @@ from remembench.tasks.layout import TOP_Z
 
 CARRY_Z = TOP_Z + 0.17  # above the drawer unit's top (0.105 m high)
 DECISION_PAUSE = 12  # a short still look at the closed drawers before acting on the memory
+SHUT = 0.002  # a drawer pulled out less than this (m) needs no closing when re-planning
 
 
 class _DrawerExpert(Expert):
@@ -47,7 +48,7 @@ class _DrawerExpert(Expert):
     def close_all(self, skip_closed: bool = False):
         # always the same order, so the arm ends in the same pose whatever the memory value
         for i in range(self.env.drawers.num_drawers):
-            if not (skip_closed and self.env.drawers.opening(self.env.sim, i) < 0.002):
+            if not (skip_closed and self.env.drawers.opening(self.env.sim, i) < SHUT):
                 yield from self.close_drawer(i)
         env = self.env
         yield from self.skills.move([0.50, 0.13, CARRY_Z - 0.05], tol=0.01)  # park: the same pose every time
@@ -95,7 +96,7 @@ class _DrawerExpert(Expert):
                     yield sk.hold()
             else:
                 for i in range(env.drawers.num_drawers):
-                    if i != self.memory and env.drawers.opening(env.sim, i) > 0.002:
+                    if i != self.memory and env.drawers.opening(env.sim, i) > SHUT:
                         yield from self.close_drawer(i)
                 while env.all_closed() and env.t - env.closed_at < env.hold_steps + 2:  # full: the stated wait
                     yield sk.hold()
@@ -104,7 +105,12 @@ class _DrawerExpert(Expert):
                 yield from self.open_drawer(drawer)
         yield from self.fetch(self.memory, holding)
 
+    def plan(self):
+        drawer = yield from self.recall_and_open()
+        yield from self.fetch(drawer)
+
     def fetch(self, drawer: int, holding: bool = False):
+        """Take the item out of ``drawer`` (already held: carry on) and finish the task."""
         raise NotImplementedError
 
     def pick_from(self, drawer: int, names):
@@ -118,10 +124,6 @@ class _DrawerExpert(Expert):
 class RetrieveFruitExpert(_DrawerExpert):
     """Memory: the drawer the fruit was seen in."""
 
-    def plan(self):
-        drawer = yield from self.recall_and_open()
-        yield from self.fetch(drawer)
-
     def fetch(self, drawer: int, holding: bool = False):
         env, sk = self.env, self.skills
         if not holding:
@@ -134,10 +136,6 @@ class RetrieveFruitExpert(_DrawerExpert):
 
 class RetrieveOilExpert(_DrawerExpert):
     """Memory: the drawer that holds the named bottle."""
-
-    def plan(self):
-        drawer = yield from self.recall_and_open()
-        yield from self.fetch(drawer)
 
     def fetch(self, drawer: int, holding: bool = False):
         env, sk = self.env, self.skills
