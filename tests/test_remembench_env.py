@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -58,6 +60,37 @@ def test_gym_make_and_observation_contract():
     assert env.unwrapped.env_args()["env_name"] == "remembench/CookMeat-lite-v0"
     assert "<mujoco" in env.unwrapped.model_xml()[:200]
     env.close()
+
+
+def _vm_data_mb() -> float:
+    for line in open("/proc/self/status"):
+        if line.startswith("VmData:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmData in /proc/self/status")
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads the process size from Linux's /proc")
+def test_closing_an_env_frees_its_simulation_at_once():
+    """Each env's MuJoCo arena is over a gigabyte of address space. close() must free it then, not at
+    some later garbage collection: a process that builds envs one after another (evaluation, the
+    tests) otherwise grows until it can no longer fork (ENOMEM under Linux's overcommit heuristic)."""
+    import gc
+
+    gc.collect()
+    gc.disable()  # only close() may free the simulation here
+    try:
+        sizes = []
+        for _ in range(3):
+            env = remembench.make("RetrieveFruit", "lite", render=False)
+            env.reset(seed=0)
+            env.close()
+            assert env.unwrapped.sim_env.sim is None
+            del env
+            sizes.append(_vm_data_mb())
+    finally:
+        gc.enable()
+    # a leaked env would add its whole arena (~1400 MB) per round
+    assert sizes[2] - sizes[0] < 300, f"address space grew {sizes} MB over closed envs"
 
 
 def test_render_false_has_no_image_keys():

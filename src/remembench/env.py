@@ -212,6 +212,9 @@ class RememEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        # robosuite's close frees the MjSim; without it each closed env keeps its MuJoCo arena (~1.4 GB of
+        # address space) until a garbage collection, and a process that builds many envs cannot fork
+        self.sim_env.close()
 
 
 def canonical_quat(q: np.ndarray) -> np.ndarray:
