@@ -56,19 +56,26 @@ def test_the_policy_drives_then_the_expert_finishes_and_the_file_trains(tiny_pol
     kw = dict(encoder_id="patch4", memory_steps=4, memory_stride=2, chunk_size=3, text_dim=32, windows="cover")
     masked = HistoryDataset(out, supervise_from_handover=True, **kw)
     plain = HistoryDataset(out, **kw)
+    plain_at = {plain.window(i)[1]: i for i in range(len(plain))}
     checked = 0
     for i in range(len(masked)):
         _, t = masked.window(i)
+        assert t + 2 >= k, "a window whose every chunk ends before the handover has no target: dropped"
+        item, same = masked[i], plain[plain_at[t]]
         steps = plain.memory_steps_of(t)[:, None] + np.arange(3)[None]
-        a, b = masked[i]["action_is_pad"].numpy(), plain[i]["action_is_pad"].numpy()
-        np.testing.assert_array_equal(a, b | (steps < k))
+        # the driver's actions are history, not padding: the previous-action input still sees them
+        assert torch.equal(item["action_is_pad"], same["action_is_pad"])
+        np.testing.assert_array_equal(item["action_is_context"].numpy(), (steps < k) & ~same["action_is_pad"].numpy())
         checked += int((steps < k).any() and (steps >= k).any())
     assert checked > 0, "some windows straddle the handover"
+    assert len(masked) < len(plain) and min(plain_at) < k - 2, "windows before the handover were dropped"
     expert_kw = dict(kw, windows="every-step")
     e_masked, e_plain = HistoryDataset(retrievefruit_demos, supervise_from_handover=True, **expert_kw), \
         HistoryDataset(retrievefruit_demos, **expert_kw)
     for i in (0, len(e_plain) // 2, len(e_plain) - 1):  # expert demos: no handover, every step supervised
         assert torch.equal(e_masked[i]["action_is_pad"], e_plain[i]["action_is_pad"])
+        assert not e_masked[i]["action_is_context"].any()
+    assert len(e_masked) == len(e_plain)
     # expert demos and policy-then-expert episodes train together
     policy_dir, rows = tiny_training_run(tmp_path / "runs", retrievefruit_demos, model={},
                                          data={"extra_paths": [str(out)], "val_demos": 0,

@@ -115,6 +115,25 @@ def test_causal_and_reads_the_previous_action(name):
 
 
 @pytest.mark.parametrize("name", ALL)
+def test_context_actions_are_history_but_not_targets(name):
+    """``action_is_context`` (a driver's steps in a DAgger episode): their targets leave the loss, but the
+    action executed there still reaches the next step, as in deployment (padding would hide it)."""
+    torch.manual_seed(0)
+    p = small(name)
+    batch = batch_for(p, steps=6)
+    batch["action_is_context"] = torch.zeros(batch["action"].shape[:3], dtype=torch.bool)
+    batch["action_is_context"][:, :3] = True  # steps 0-2 were driven
+    loss_a, _ = p(batch)
+    changed = {k: v.clone() for k, v in batch.items()}
+    changed["action"][:, :3, 1:] += 100.0  # targets of the driven steps only (not the executed actions)
+    assert torch.allclose(p(changed)[0], loss_a)
+    acted = {k: v.clone() for k, v in batch.items()}
+    acted["action"][:, 2, 0] += 3.0  # the driver's executed action at step 2 is step 3's previous action
+    assert not torch.allclose(p.predict_action_chunk(acted)[:, 3], p.predict_action_chunk(batch)[:, 3], atol=1e-4)
+    assert not torch.allclose(p(acted)[0], loss_a)
+
+
+@pytest.mark.parametrize("name", ALL)
 def test_prev_action_drop_one_removes_the_action_input_in_training_and_streaming(name):
     torch.manual_seed(0)
     p = small(name, prev_action_drop=1.0)

@@ -361,3 +361,32 @@ def test_full_size_window_n512_stride4(tmp_path):
     end = _ds(path, memory_steps=2, memory_stride=4, chunk_size=32, encoder_id="patch4")
     last = _window(end, "demo_0", 2099)
     assert last["action_is_pad"][-1].tolist() == [False] + [True] * 31
+
+
+def _set_handover(path, steps: dict[str, int]) -> None:
+    import json
+
+    import h5py
+
+    with h5py.File(path, "r+") as f:
+        for demo, k in steps.items():
+            g = f[f"data/{demo}"]
+            g.attrs["ep_meta"] = json.dumps({**json.loads(g.attrs["ep_meta"]), "handover_step": k})
+
+
+def test_supervise_from_handover_keeps_driven_steps_as_history_and_drops_targetless_windows(demos):
+    _set_handover(demos, {"demo_0": 6})  # demo_0 driven for 6 of its 10 steps; demo_1 an expert demo
+    ds = _ds(demos, memory_stride=1, chunk_size=2, supervise_from_handover=True)
+    assert [ds.window(i) for i in range(len(ds))][:2] == [("demo_0", 5), ("demo_0", 6)]  # t + 1 >= 6
+    assert len(ds) == (10 - 5) + 7
+    item = _window(ds, "demo_0", 6)
+    assert not item["action_is_pad"].any()  # every chunk entry exists ...
+    assert item["action_is_context"].tolist() == [[True, True], [True, True], [True, False], [False, False]]
+    assert not item["observation.previous_action_is_pad"]  # ... and the driver's action before the window is real
+    assert not _window(ds, "demo_1", 0)["action_is_context"].any()
+    plain = _ds(demos, memory_stride=1, chunk_size=2)
+    assert "action_is_context" not in plain[0] and len(plain) == 17
+    ds.close(), plain.close()
+    _set_handover(demos, {"demo_0": 10, "demo_1": 7})  # the driver finished both episodes
+    with pytest.raises(ValueError, match="leaves no supervised step"):
+        _ds(demos, supervise_from_handover=True)

@@ -19,7 +19,9 @@ every value zero. Keys (no batch dim):
   (T, 3, H, W) uint8.
 - ``action`` (T, H, Da): ``actions[t_j : t_j + H]`` at control rate; past the episode end the
   last action is repeated and ``action_is_pad`` (T, H) is True. Padded steps: zeros, all pad.
-  The action executed at memory step j is ``action[j, 0]``.
+  The action executed at memory step j is ``action[j, 0]``. With ``supervise_from_handover``
+  also ``action_is_context`` (T, H) bool: actions that were executed (so they are history, not
+  padding) but are not training targets (a driver's, before the expert took over).
 - ``observation.timestep`` (T,) long: memory-step index from the episode start, ``t_j // s``
   (0 for padded steps).
 - ``observation.previous_action`` (Da,) = ``actions[t_0 - s]``, the action executed at the
@@ -119,8 +121,10 @@ class HistoryDataset(Dataset):
     proprio state, as ``observation.state`` holds it) for PolicyConfig.final_state_weight.
     ``supervise_from_handover`` supervises only the control steps from each episode's
     ``ep_meta['handover_step']`` on (``prism dagger`` episodes: where the expert acted, HG-DAgger's
-    rule); the driver's steps stay in memory as context, their targets marked ``action_is_pad``.
-    Episodes without a handover step (expert demonstrations) are supervised throughout.
+    rule): the driver's steps stay in memory as context (their executed actions still feed the next
+    step as its previous action) and are marked in ``action_is_context`` (T, H), which the loss leaves
+    out; windows with no supervised step at all are dropped. Episodes without a handover step (expert
+    demonstrations) are supervised throughout.
     """
 
     def __init__(self, path: str | Path, *, encoder_id: str | None = None, memory_steps: int,
@@ -212,6 +216,13 @@ class HistoryDataset(Dataset):
             starts = [cover_window_ends(int(n), self.memory_steps, self.memory_stride) for n in self._lengths]
         else:
             starts = [np.arange(0, n, self.window_stride, dtype=np.int64) for n in self._lengths]
+        if self._supervised_from is not None:
+            # a window whose every chunk ends before the handover has no target: it would only take a batch slot
+            starts = [s[(s + self.chunk_size - 1 >= k) & (k < n)]
+                      for s, k, n in zip(starts, self._supervised_from, self._lengths)]
+            if not sum(len(s) for s in starts):
+                raise ValueError(f"{self.path}: supervise_from_handover leaves no supervised step (every "
+                                 "episode's handover_step is at or after its end: the driver finished them all)")
         self._win_demo = np.concatenate([np.full(len(s), i, np.int64) for i, s in enumerate(starts)])
         self._win_t = np.concatenate(starts)
         self._stats: dict | None = None
@@ -357,8 +368,6 @@ class HistoryDataset(Dataset):
 
         chunk = tj[:, None] + np.arange(H)[None]                       # (T, H) control steps
         action_is_pad = (chunk >= n) | state_is_pad[:, None]
-        if self._supervised_from is not None:  # the driver's steps: context, not targets
-            action_is_pad |= chunk < self._supervised_from[d]
         action = self._actions[off + np.clip(chunk, 0, n - 1)]          # repeats the last action at the end
         action[state_is_pad] = 0.0
 
@@ -374,6 +383,8 @@ class HistoryDataset(Dataset):
             "observation.state_is_pad": torch.from_numpy(state_is_pad),
             "action": torch.from_numpy(action),
             "action_is_pad": torch.from_numpy(action_is_pad),
+            **({} if self._supervised_from is None else  # the driver's steps: executed, but not targets
+               {"action_is_context": torch.from_numpy((chunk < self._supervised_from[d]) & ~action_is_pad)}),
             "observation.timestep": torch.from_numpy(timestep.astype(np.int64)),
             "observation.previous_action": torch.from_numpy(previous_action),
             "observation.previous_action_is_pad": torch.tensor(previous_pad),

@@ -11,7 +11,8 @@ A policy = observation tokenizer (shared) -> memory backbone (the thing being co
 Batch keys follow LeRobot: ``observation.state`` (B,T,Dp), ``observation.features.<cam>``
 (B,T,K,D) or ``observation.images.<cam>`` (B,T,C,H,W), ``task`` (list of strings or
 (B, text_dim) / (B, L, text_dim) embeddings), ``action`` (B,T,H,Da) chunk targets, and
-``<key>_is_pad`` masks. Optional: ``observation.timestep`` (B,T) absolute step indices used
+``<key>_is_pad`` masks. ``action_is_context`` (B,T,H), optional: actions that were executed
+(history: they still feed the next step's previous action) but are not targets. Optional: ``observation.timestep`` (B,T) absolute step indices used
 as rotary positions (default 0..T-1), ``observation.previous_action`` (B,Da) the action
 executed just before the window's first step, with ``observation.previous_action_is_pad`` (B,).
 """
@@ -319,6 +320,8 @@ class Policy(nn.Module):
         b, t = step_pad.shape
         target = _get(batch, "action", (b, t, cfg.chunk_size, cfg.action_dim))
         valid = ~_get_mask(batch, "action_is_pad", (b, t, cfg.chunk_size), target.device) & ~step_pad[..., None]
+        if "action_is_context" in batch:  # executed by a driver: history for the memory, not a target
+            valid &= ~_get_mask(batch, "action_is_context", (b, t, cfg.chunk_size), target.device)
         pred, extra = self.head(feats)
         loss = bc_loss(cfg.loss, pred, extra, self.normalizer.action(target), valid)
         metrics = {"bc_loss": float(loss.detach())}

@@ -46,6 +46,9 @@ def supervised_targets(batch: Mapping[str, Any]) -> int:
     if not isinstance(pad, torch.Tensor):
         return supervised_timesteps(batch) * int(batch["action"].shape[2])
     valid = ~pad.bool()
+    context = batch.get("action_is_context")
+    if isinstance(context, torch.Tensor):
+        valid = valid & ~context.bool()
     state_pad = batch.get("observation.state_is_pad")
     if isinstance(state_pad, torch.Tensor):
         valid = valid & ~state_pad.bool()[..., None]
