@@ -386,6 +386,10 @@ def test_supervise_from_handover_keeps_driven_steps_as_history_and_drops_targetl
     assert not _window(ds, "demo_1", 0)["action_is_context"].any()
     plain = _ds(demos, memory_stride=1, chunk_size=2)
     assert "action_is_context" not in plain[0] and len(plain) == 17
+    # action statistics summarise the targets only (demo_0's 6 driven labels are never trained on)
+    assert ds.stat_arrays()["action"].shape[0] == 17 - 6 and plain.stat_arrays()["action"].shape[0] == 17
+    np.testing.assert_array_equal(ds.stat_arrays()["action"][:4, 0], [6, 7, 8, 9])  # demo_0's actions are 1000*0 + t
+    assert len(ds.stat_arrays()["observation.state"]) == 17  # every step is an input
     ds.close(), plain.close()
     _set_handover(demos, {"demo_0": 10, "demo_1": 7})  # the driver finished both episodes
     with pytest.raises(ValueError, match="leaves no supervised step"):

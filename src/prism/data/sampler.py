@@ -422,9 +422,14 @@ class HistoryDataset(Dataset):
 
     def stat_arrays(self) -> dict[str, np.ndarray]:
         """The arrays :attr:`stats` summarises: every control step's proprio state and action, and
-        one instruction embedding per demo (a multi-file dataset pools them before summarising)."""
+        one instruction embedding per demo (a multi-file dataset pools them before summarising).
+        With ``supervise_from_handover`` the actions are the targets only: the labels recorded
+        while a driver acted are never trained on and would skew the action scale."""
         arrays = {"observation.state": self._state} if self.state_dim else {}
         arrays["action"] = self._actions
+        if self._supervised_from is not None:
+            step = np.arange(len(self._actions)) - np.repeat(self._offsets[:-1], self._lengths)
+            arrays["action"] = self._actions[step >= np.repeat(self._supervised_from, self._lengths)]
         arrays["task"] = self._task_embeddings.numpy()[self._demo_task]  # the instruction each demo was recorded with
         return arrays
 
