@@ -11,10 +11,11 @@ A policy = observation tokenizer (shared) -> memory backbone (the thing being co
 Batch keys follow LeRobot: ``observation.state`` (B,T,Dp), ``observation.features.<cam>``
 (B,T,K,D) or ``observation.images.<cam>`` (B,T,C,H,W), ``task`` (list of strings or
 (B, text_dim) / (B, L, text_dim) embeddings), ``action`` (B,T,H,Da) chunk targets, and
-``<key>_is_pad`` masks. ``action_is_context`` (B,T,H), optional: actions that were executed
-(history: they still feed the next step's previous action) but are not targets. Optional: ``observation.timestep`` (B,T) absolute step indices used
-as rotary positions (default 0..T-1), ``observation.previous_action`` (B,Da) the action
-executed just before the window's first step, with ``observation.previous_action_is_pad`` (B,).
+``<key>_is_pad`` masks. Optional: ``action_is_context`` (B,T,H), actions that were executed
+(history: each still feeds the next step's previous action) but are not targets;
+``observation.timestep`` (B,T) absolute step indices used as rotary positions (default
+0..T-1); ``observation.previous_action`` (B,Da) the action executed just before the window's
+first step, with ``observation.previous_action_is_pad`` (B,).
 """
 
 from __future__ import annotations
