@@ -374,6 +374,7 @@ def _set_handover(path, steps: dict[str, int]) -> None:
             g.attrs["ep_meta"] = json.dumps({**json.loads(g.attrs["ep_meta"]), "handover_step": k})
 
 
+@pytest.mark.filterwarnings("ignore:.*no executed_actions")  # these driven demos record labels only
 def test_supervise_from_handover_keeps_driven_steps_as_history_and_drops_targetless_windows(demos):
     _set_handover(demos, {"demo_0": 6})  # demo_0 driven for 6 of its 10 steps; demo_1 an expert demo
     ds = _ds(demos, memory_stride=1, chunk_size=2, supervise_from_handover=True)
@@ -394,3 +395,34 @@ def test_supervise_from_handover_keeps_driven_steps_as_history_and_drops_targetl
     _set_handover(demos, {"demo_0": 10, "demo_1": 7})  # the driver finished both episodes
     with pytest.raises(ValueError, match="leaves no supervised step"):
         _ds(demos, supervise_from_handover=True)
+
+
+def test_driven_steps_history_is_what_the_driver_executed_not_the_label_beside_it(demos):
+    import h5py
+
+    with h5py.File(demos, "r+") as f:  # the driver did something else than the plan's labels
+        labels = f["data/demo_0/actions"][()]
+        f["data/demo_0"].create_dataset("executed_actions", data=-labels - 1)
+    _set_handover(demos, {"demo_0": 6})
+    ds = _ds(demos, memory_stride=1, chunk_size=2, supervise_from_handover=True)
+    item = _window(ds, "demo_0", 6)  # memory steps 3..6; chunks [3, 4] ... [6, 7]
+    context = item["action_is_context"]
+    first = item["action"][..., 0]  # actions are 1000*0 + t in dimension 0; executed -t - 1
+    np.testing.assert_array_equal(first[context], -np.array([3, 4, 4, 5, 5]) - 1.0)
+    np.testing.assert_array_equal(first[~context], [6, 6, 7])  # the targets stay the expert's labels
+    assert item["observation.previous_action"][0] == -2 - 1  # step 2, driven
+    assert float(ds.stat_arrays()["action"][:, 0].min()) >= 0  # statistics: targets only, never executed
+    # an expert demo (no handover) and a run without the rule keep the labels everywhere
+    np.testing.assert_array_equal(_window(ds, "demo_1", 3)["action"][..., 0], 1000 + np.array(
+        [[0, 1], [1, 2], [2, 3], [3, 4]], np.float32))
+    plain = _ds(demos, memory_stride=1, chunk_size=2)
+    np.testing.assert_array_equal(_window(plain, "demo_0", 6)["action"][..., 0], [[3, 4], [4, 5], [5, 6], [6, 7]])
+    ds.close(), plain.close()
+
+
+def test_a_driven_episode_without_executed_actions_warns_and_keeps_its_labels(demos):
+    _set_handover(demos, {"demo_0": 6})
+    with pytest.warns(RuntimeWarning, match="no executed_actions"):
+        ds = _ds(demos, memory_stride=1, chunk_size=2, supervise_from_handover=True)
+    assert _window(ds, "demo_0", 6)["observation.previous_action"][0] == 2
+    ds.close()

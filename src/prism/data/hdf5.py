@@ -208,6 +208,14 @@ class DemoFile:
             actions = actions[:, None]
         return actions
 
+    def executed_actions(self, demo: str) -> np.ndarray | None:
+        """(N, Da) float32: what was executed where it differs from the label (perturbed or driven
+        steps, ``remembench collect``); None for a demo that records only its labels."""
+        if not isinstance(self._demo(demo).get("executed_actions"), h5py.Dataset):
+            return None
+        executed = np.asarray(self._read(demo, "executed_actions"), dtype=np.float32)
+        return executed[:, None] if executed.ndim == 1 else executed
+
     def obs(self, demo: str, key: str, index: Any = slice(None)) -> np.ndarray:
         """Rows ``index`` (int, slice, or sequence of ints in any order) of ``obs/<key>``; only
         those rows are read from disk."""

@@ -21,7 +21,9 @@ every value zero. Keys (no batch dim):
   last action is repeated and ``action_is_pad`` (T, H) is True. Padded steps: zeros, all pad.
   The action executed at memory step j is ``action[j, 0]``. With ``supervise_from_handover``
   also ``action_is_context`` (T, H) bool: actions that were executed (so they are history, not
-  padding) but are not training targets (a driver's, before the expert took over).
+  padding) but are not training targets (a driver's, before the expert took over); at those steps
+  ``action`` (and ``observation.previous_action``) is the file's ``executed_actions``, what the
+  driver did, not the label recorded beside it.
 - ``observation.timestep`` (T,) long: memory-step index from the episode start, ``t_j // s``
   (0 for padded steps).
 - ``observation.previous_action`` (Da,) = ``actions[t_0 - s]``, the action executed at the
@@ -121,8 +123,8 @@ class HistoryDataset(Dataset):
     proprio state, as ``observation.state`` holds it) for PolicyConfig.final_state_weight.
     ``supervise_from_handover`` supervises only the control steps from each episode's
     ``ep_meta['handover_step']`` on (``prism dagger`` episodes: where the expert acted, HG-DAgger's
-    rule): the driver's steps stay in memory as context (their executed actions still feed the next
-    step as its previous action) and are marked in ``action_is_context`` (T, H), which the loss leaves
+    rule): the driver's steps stay in memory as context (their executed actions, the file's
+    ``executed_actions``, feed the next step as its previous action) and are marked in ``action_is_context`` (T, H), which the loss leaves
     out; windows with no supervised step at all are dropped. Episodes without a handover step (expert
     demonstrations) are supervised throughout.
     """
@@ -181,6 +183,8 @@ class HistoryDataset(Dataset):
             # first supervised control step per demo (0: every step)
             self._supervised_from = (np.array([int(f.ep_meta(d).get("handover_step", 0)) for d in self.demo_keys],
                                               dtype=np.int64) if supervise_from_handover else None)
+            if self._supervised_from is not None:
+                self._driven_steps_hold_executed_actions(f)
             dataset_hash = f.content_hash() if encoder_id is not None else None
             self._image_shape = None
             if encoder_id is None and self.cameras:
@@ -269,6 +273,25 @@ class HistoryDataset(Dataset):
         self._coords = np.concatenate(coords) if with_coords else None
         self._coords_pad = np.concatenate(coords_pad) if with_coords else None
         self.num_objects = int(self._coords.shape[1]) if with_coords else None
+
+    def _driven_steps_hold_executed_actions(self, f) -> None:
+        """Before the handover the file's labels are the expert's (a plan running beside the driver),
+        but what the policy must remember is what the driver did: those steps are history only (never
+        targets, outside the statistics), so their rows hold ``executed_actions``, which the
+        previous-action input and the context entries of ``action`` then read."""
+        for i, d in enumerate(self.demo_keys):
+            k, off = min(int(self._supervised_from[i]), int(self._lengths[i])), int(self._offsets[i])
+            if k <= 0:
+                continue
+            executed = f.executed_actions(d)
+            if executed is None:
+                warnings.warn(f"{self.path}: {d} has a handover_step but no executed_actions; its driven steps' "
+                              "history is the recorded labels", RuntimeWarning, stacklevel=3)
+                continue
+            if executed.shape != (int(self._lengths[i]), self.action_dim):
+                raise ValueError(f"{self.path}: {d}/executed_actions has shape {executed.shape}, its actions "
+                                 f"{(int(self._lengths[i]), self.action_dim)}; the file was written incorrectly")
+            self._actions[off:off + k] = executed[:k]
 
     def _read_memory_classes(self, f) -> tuple[np.ndarray, int]:
         """Each demo's memory class, and how many classes there are: ep_meta['num_choices'] where the
