@@ -369,6 +369,12 @@ def test_random_shift_augments_features_and_pixels_once_per_window():
                                 "train": {"augment": {"shift": 0.05}}}).train.augment.shift == 0.05
 
 
+@pytest.mark.parametrize("encoder_id", ["patchy", "patch4x", "patch4-mine", "vit-mae:", "resnet18", "dino"])
+def test_an_unknown_encoder_id_is_a_config_error_before_any_data_is_read(encoder_id):
+    with pytest.raises(ConfigError, match=rf"data\.encoder_id: unknown encoder id '{encoder_id}'; known kinds"):
+        RunConfig.from_dict({"data": {"encoder_id": encoder_id, "path": "no/such/file.hdf5"}})
+
+
 # ---------------------------------------------------------------------- checkpoints -------
 def test_optimizer_and_rng_round_trip_through_safetensors(tmp_path):
     torch.manual_seed(0)

@@ -43,6 +43,7 @@ from typing import Any, Mapping
 import yaml
 
 from .config import ConfigError
+from .encoders.ids import EncoderIdError, encoder_kind
 
 PRECISIONS = ("fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
@@ -185,6 +186,11 @@ class DataConfig:
         for name in ("memory_stride", "window_stride"):
             _positive_int("data", name, getattr(self, name))
         _positive_int("data", "max_demos", self.max_demos, allow_none=True)
+        if self.encoder_id is not None:
+            try:
+                encoder_kind(self.encoder_id)
+            except EncoderIdError as e:
+                raise ConfigError(f"data.encoder_id: {e} (or null to train on images)") from None
         _check(self.windows in ("every-step", "cover"),
                f"data.windows must be 'every-step' or 'cover', got {self.windows!r}")
         if self.text_encoder is not None:
@@ -328,7 +334,7 @@ class RunConfig:
         _check(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0,
                f"seed must be an integer >= 0, got {self.seed!r}")
         encoder = self.data.encoder_id
-        _check(not self.train.augment.shift or encoder is None or encoder.startswith("patch"),
+        _check(not self.train.augment.shift or encoder is None or encoder_kind(encoder) == "patch",
                f"train.augment.shift={self.train.augment.shift} shifts pixels or the pooled image of "
                f"patch<K> features; data.encoder_id={encoder!r} features were encoded by a learned "
                f"network and cannot be shifted after the fact: use a patch encoder or images")

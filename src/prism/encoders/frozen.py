@@ -37,16 +37,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .grid import token_grid
+from .ids import CNN_RANDOM_ID, ENCODER_KINDS, PATCH_ID, EncoderIdError, encoder_kind  # noqa: F401 (re-exported)
 from .weights import WeightsError, file_sha256, load_into, load_state_dict_file
 
-ENCODER_KINDS = ("patch<K>[x<P>]", "cnn-random[-<seed>]", "vit-mae:<folder>", "resnet18:<file>")
 # Bump when a built-in encoder's computation changes, so caches built by older code become stale.
 BUILTIN_CODE_VERSION = 1
 PATCH_POOL = 4  # default pixels per patch side after pooling (D = 3 * pool**2)
-
-
-class EncoderIdError(ValueError):
-    """An encoder id that names no known encoder, or whose weights cannot be found."""
 
 
 class FrozenEncoder:
@@ -164,9 +160,7 @@ class _ResNetTokens(nn.Module):
 
 # ----------------------------------------------------------------------------- ids ----------
 def _split(encoder_id: str) -> tuple[str, str]:
-    if not isinstance(encoder_id, str) or not encoder_id:
-        raise EncoderIdError(f"encoder id must be a non-empty string, got {encoder_id!r}; "
-                             f"known kinds: {', '.join(ENCODER_KINDS)}")
+    encoder_kind(encoder_id)  # a clear error for a malformed or unknown id
     kind, _, arg = encoder_id.partition(":")
     return kind, arg
 
@@ -205,11 +199,11 @@ def load_frozen_encoder(encoder_id: str, device: str | torch.device = "cpu", bat
     """Build the frozen encoder named by ``encoder_id`` (see the module docstring for the ids)."""
     kind, arg = _split(encoder_id)
     kw = dict(device=device, batch_size=batch_size)
-    m = re.fullmatch(r"patch(\d+)(?:x(\d+))?", encoder_id)
+    m = PATCH_ID.fullmatch(encoder_id)
     if m:
         return PatchPoolEncoder(encoder_id, int(m.group(1)), int(m.group(2) or PATCH_POOL),
                                 fingerprint=encoder_fingerprint(encoder_id), **kw).to(device)
-    m = re.fullmatch(r"cnn-random(?:-(\d+))?", encoder_id)
+    m = CNN_RANDOM_ID.fullmatch(encoder_id)
     if m:
         from .cnn import CNNConfig, ConvTokenEncoder
 
@@ -243,5 +237,4 @@ def load_frozen_encoder(encoder_id: str, device: str | torch.device = "cpu", bat
         module = _ResNetTokens(trunk, (4, 4))
         return ModuleEncoder(encoder_id, module, 16, ResNet18Trunk.out_channels, mean=IMAGENET_MEAN,
                              std=IMAGENET_STD, fingerprint=encoder_fingerprint(encoder_id), **kw).to(device)
-    raise EncoderIdError(f"unknown encoder id {encoder_id!r}; known kinds: {', '.join(ENCODER_KINDS)} "
-                         "(e.g. 'patch16', 'patch4x8', 'cnn-random', 'vit-mae:runs/mae', 'resnet18:weights/resnet18.pth')")
+    raise AssertionError(f"encoder_kind accepts {encoder_id!r} but no builder here handles it")
