@@ -124,8 +124,9 @@ class HistoryDataset(Dataset):
     ``supervise_from_handover`` supervises only the control steps from each episode's
     ``ep_meta['handover_step']`` on (``prism dagger`` episodes: where the expert acted, HG-DAgger's
     rule): the driver's steps stay in memory as context (their executed actions, the file's
-    ``executed_actions``, feed the next step as its previous action) and are marked in ``action_is_context`` (T, H), which the loss leaves
-    out; windows with no supervised step at all are dropped. Episodes without a handover step (expert
+    ``executed_actions``, feed the next step as its previous action) and are marked in
+    ``action_is_context`` (T, H), which the loss leaves out; windows with no supervised step at all
+    are dropped. Episodes without a handover step (expert
     demonstrations) are supervised throughout.
     """
 
