@@ -126,8 +126,7 @@ class HistoryDataset(Dataset):
     rule): the driver's steps stay in memory as context (their executed actions, the file's
     ``executed_actions``, feed the next step as its previous action) and are marked in
     ``action_is_context`` (T, H), which the loss leaves out; windows with no supervised step at all
-    are dropped. Episodes without a handover step (expert
-    demonstrations) are supervised throughout.
+    are dropped. Episodes without a handover step (expert demonstrations) are supervised throughout.
     """
 
     def __init__(self, path: str | Path, *, encoder_id: str | None = None, memory_steps: int,
@@ -280,19 +279,23 @@ class HistoryDataset(Dataset):
         but what the policy must remember is what the driver did: those steps are history only (never
         targets, outside the statistics), so their rows hold ``executed_actions``, which the
         previous-action input and the context entries of ``action`` then read."""
+        unrecorded = []
         for i, d in enumerate(self.demo_keys):
             k, off = min(int(self._supervised_from[i]), int(self._lengths[i])), int(self._offsets[i])
             if k <= 0:
                 continue
             executed = f.executed_actions(d)
             if executed is None:
-                warnings.warn(f"{self.path}: {d} has a handover_step but no executed_actions; its driven steps' "
-                              "history is the recorded labels", RuntimeWarning, stacklevel=3)
+                unrecorded.append(d)
                 continue
             if executed.shape != (int(self._lengths[i]), self.action_dim):
                 raise ValueError(f"{self.path}: {d}/executed_actions has shape {executed.shape}, its actions "
                                  f"{(int(self._lengths[i]), self.action_dim)}; the file was written incorrectly")
             self._actions[off:off + k] = executed[:k]
+        if unrecorded:  # one warning per file, not one per demo
+            warnings.warn(f"{self.path}: {len(unrecorded)} demos ({', '.join(unrecorded[:3])}"
+                          f"{', ...' if len(unrecorded) > 3 else ''}) have a handover_step but no executed_actions; "
+                          "their driven steps' history is the recorded labels", RuntimeWarning, stacklevel=3)
 
     def _read_memory_classes(self, f) -> tuple[np.ndarray, int]:
         """Each demo's memory class, and how many classes there are: ep_meta['num_choices'] where the
