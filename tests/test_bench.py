@@ -46,3 +46,18 @@ def test_eval_inference_benchmark_times_both_modes_and_refuses_bad_arguments(tmp
     assert png.stat().st_size > 0
     with pytest.raises(SystemExit):
         bench.main(["--envs", "0"])
+
+
+def test_env_worker_reuse_benchmark_times_fresh_and_kept_workers(tmp_path):
+    """benchmarks/bench_env_worker_reuse.py: the same expert evaluation with fresh and with kept workers."""
+    from _benchmark_helpers import load_benchmark
+
+    bench = load_benchmark("bench_env_worker_reuse")
+    out = tmp_path / "reuse.json"
+    result = bench.main(["--repeats", "1", "--out", str(out)])
+    assert [r["workers"] for r in result["rows"]] == ["fresh", "kept"]
+    assert all(r["seconds"] > 0 and r["steps"] > 0 for r in result["rows"])
+    assert result["rows"][0]["steps"] == result["rows"][1]["steps"]  # the same trial either way
+    assert json.loads(out.read_text())["mean_seconds"].keys() == {"fresh", "kept"}
+    with pytest.raises(SystemExit):
+        bench.main(["--num-envs", "0"])

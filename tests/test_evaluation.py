@@ -426,6 +426,40 @@ def test_an_interrupted_evaluation_resumes_from_its_finished_trials(tmp_path):
     assert agent.waves == [2, 2, 2] and (tmp_path / "trials.jsonl.stale").exists()
 
 
+def test_the_next_evaluation_of_the_same_env_borrows_the_last_ones_workers(monkeypatch):
+    """The last evaluation's env workers stay for the next one of the same env (starting one costs seconds
+    on ReMemBench), with the same trials as fresh workers; another env, or an interrupted evaluation, keeps none."""
+    import prism.evaluation.runner as runner
+
+    started = []
+
+    class CountedWorker(runner.EnvWorker):
+        def __init__(self, spec, *args, **kwargs):
+            started.append(spec.kwargs["camera_size"])
+            super().__init__(spec, *args, **kwargs)
+
+    monkeypatch.setattr(runner, "EnvWorker", CountedWorker)
+    runner.close_idle_env_workers()
+    c = cfg(trials=4, num_envs=2, video_trials=0)
+    fresh = run_rollouts(WaveCountingAgent(), c, progress=False).to_dict()
+    assert started == [8, 8]
+    kept = list(runner._idle_pool.workers)
+    again = run_rollouts(WaveCountingAgent(), c, progress=False).to_dict()
+    assert started == [8, 8] and again == fresh and runner._idle_pool.workers == kept
+    run_rollouts(WaveCountingAgent(), cfg(trials=3, num_envs=3, video_trials=0), progress=False)
+    assert started == [8, 8, 8]  # one more env: only it starts
+    kept = list(runner._idle_pool.workers)
+    run_rollouts(WaveCountingAgent(), cfg(trials=1, num_envs=1, camera_size=16, video_trials=0), progress=False)
+    assert started == [8, 8, 8, 16] and not any(w.alive for w in kept)  # another env: the kept ones stop
+    with pytest.raises(KeyboardInterrupt):
+        run_rollouts(WaveCountingAgent(stop_at_wave=1), cfg(trials=1, num_envs=1, camera_size=16), progress=False)
+    assert runner._idle_pool is None  # a worker may have been mid-command: none is kept
+    run_rollouts(WaveCountingAgent(), cfg(trials=1, num_envs=1, camera_size=16, video_trials=0), progress=False)
+    last = runner._idle_pool.workers[0]
+    runner.close_idle_env_workers()
+    assert runner._idle_pool is None and not last.alive
+
+
 def test_a_trial_that_crashed_beyond_its_retries_runs_again_on_resume(tmp_path):
     marker = tmp_path / "crashed"
     c = cfg(trials=2, num_envs=2, retries=0, env_kwargs={"crash_seed": EVAL_SEED_BASE, "crash_marker": str(marker)})

@@ -155,18 +155,40 @@ def test_quickstart_smoke_end_to_end(tmp_path):
     _extended_eval_reuses_finished_trials(out / "runs" / "prism" / "policy", out / "eval" / "prism")
 
 
-def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys):
+TOY = ["train.max_steps=3", "train.batch_size=2", "train.warmup_steps=1", "train.checkpoint_every=3",
+       "model.d_model=32", "model.head_hidden=32", "data.memory_steps=8"]
+
+
+@pytest.fixture(scope="module")
+def perturbed_cookmeat(tmp_path_factory) -> Path:
+    """An earlier experiment's OUT/data: two CookMeat-lite demonstrations collected with execution noise 0.1
+    and their patch4 feature cache, what ``--episodes 2 --perturb 0.1`` collects. Collected once for the
+    experiment tests that reuse a folder of demonstrations (--data-from)."""
+    from prism.pipeline import prepare_data
+
+    data = tmp_path_factory.mktemp("perturbed_cookmeat") / "data"
+    prepare_data("CookMeat", "lite", 2, data, perturb=0.1, encoder_id="patch4")
+    return data
+
+
+def _grid(data: Path, out: Path, *extra: str) -> list[str]:
+    """``prism experiment grid`` of PRISM on CookMeat at toy size, on the demonstrations in ``data`` (the
+    overrides after ``--``, so an option taking several values before them cannot swallow them)."""
+    return ["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2", "--trials", "1",
+            "--perturb", "0.1", "--data-from", str(data), "--out", str(out), *extra, "--", *TOY]
+
+
+def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path):
     """prism experiment scaling at toy size: every n is trained (two at a time), evaluated and plotted;
-    with --perturb its demonstrations are collected with execution noise, into their own file."""
+    with --perturb its demonstrations are collected with execution noise, into their own file; --ensemble
+    adds a training seed per n and evaluates the seeds' policies acting as one."""
     import h5py
 
     from prism.cli import main
 
     out = tmp_path / "scaling"
-    toy = ["train.max_steps=3", "train.batch_size=2", "train.warmup_steps=1", "train.checkpoint_every=3",
-           "model.d_model=32", "model.head_hidden=32", "data.memory_steps=8"]
     assert main(["experiment", "scaling", "--task", "CookMeat", "--n", "1", "4", "--episodes", "2", "--trials", "1",
-                 "--encoder", "patch4", "--perturb", "0.1", "--out", str(out), *toy]) == 0
+                 "--encoder", "patch4", "--perturb", "0.1", "--out", str(out), *TOY]) == 0
     data = json.loads((out / "results.json").read_text())
     assert data["collect_perturb"] == 0.1
     with h5py.File(out / "data" / "CookMeat-lite-perturb0.1.hdf5", "r") as f:
@@ -184,10 +206,10 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     assert table[3].startswith("| 4 | 16 control steps (0.8 s) |") and "burner_on" in table[3]
     with pytest.raises(ValueError, match="exceeds the training windows"):
         main(["experiment", "scaling", "--task", "CookMeat", "--n", "16", "--episodes", "2", "--trials", "1",
-              "--encoder", "patch4", "--perturb", "0.1", "--out", str(out), *toy])
+              "--encoder", "patch4", "--perturb", "0.1", "--out", str(out), *TOY])
     # --ensemble: per memory n, the training seeds' policies acting as one (seed 0 resumed, seed 1 trained)
     ensemble = ["experiment", "scaling", "--task", "CookMeat", "--n", "1", "--episodes", "2", "--trials", "1",
-                "--encoder", "patch4", "--perturb", "0.1", "--ensemble", "mean", "--out", str(out), *toy]
+                "--encoder", "patch4", "--perturb", "0.1", "--ensemble", "mean", "--out", str(out), *TOY]
     with pytest.raises(ValueError, match="give two or more"):
         main(ensemble)
     assert main([*ensemble, "--seeds", "0", "1"]) == 0
@@ -202,15 +224,23 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     assert table[table.index("| memory n | ensemble of the seeds | mean seed | best seed (picked on test) |") + 2] \
         .startswith("| 1 | ")
 
-    # --data-from: a second experiment trains on the first one's demonstrations, untouched
-    demo_file = out / "data" / "CookMeat-lite-perturb0.1.hdf5"
+
+def test_grid_on_another_experiments_demonstrations_evaluates_again_only_what_changed(perturbed_cookmeat, tmp_path,
+                                                                                      capsys):
+    """--data-from trains on an earlier experiment's demonstrations, untouched; --batched-inference keeps its
+    evaluation apart; a saved evaluation is read back only while its settings and weights are the same; a
+    folder without the file is refused before any work."""
+    from safetensors.torch import save_file
+
+    from prism.cli import main
+    from prism.evaluation.journal import folder_fingerprint
+
+    demo_file = perturbed_cookmeat / "CookMeat-lite-perturb0.1.hdf5"
     before = demo_file.stat().st_mtime_ns
     reuse = tmp_path / "reuse"
-    assert main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2",
-                 "--trials", "1", "--perturb", "0.1", "--data-from", str(out / "data"), "--out", str(reuse),
-                 *toy]) == 0
+    assert main(_grid(perturbed_cookmeat, reuse)) == 0
     grid = json.loads((reuse / "results.json").read_text())
-    assert grid["data_dir"] == str(out / "data") and not (reuse / "data").exists()
+    assert grid["data_dir"] == str(perturbed_cookmeat) and not (reuse / "data").exists()
     assert grid["encoder_id"] == "patch4" and grid["recipe"] == "quickstart.yaml"  # what merge compares
     assert demo_file.stat().st_mtime_ns == before
     trained_on = yaml.safe_load((reuse / "runs" / "CookMeat-lite-prism-seed0" / "config.yaml").read_text())
@@ -223,9 +253,7 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     run_dir = reuse / "runs" / "CookMeat-lite-prism-seed0"
     alone = (run_dir / "eval" / "eval.json").read_text()
     assert json.loads(alone)["settings"]["inference"] == "alone" and grid["inference"] == "alone"
-    grid_args = ["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2", "--trials", "1",
-                 "--perturb", "0.1", "--data-from", str(out / "data"), "--out", str(reuse), *toy]
-    assert main([*grid_args, "--batched-inference", "--num-envs", "1"]) == 0
+    assert main(_grid(perturbed_cookmeat, reuse, "--batched-inference", "--num-envs", "1")) == 0
     assert json.loads((reuse / "results.json").read_text())["inference"] == "batched"
     batched = json.loads((run_dir / "eval-batched" / "eval.json").read_text())["settings"]
     assert (batched["inference"], batched["num_envs"]) == ("batched", 1)
@@ -235,29 +263,56 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     del legacy["settings"]["inference"]
     (run_dir / "eval" / "eval.json").write_text(json.dumps(legacy))
     capsys.readouterr()
-    assert main(grid_args) == 0
+    assert main(_grid(perturbed_cookmeat, reuse)) == 0
     assert "so it runs again (the earlier one is kept as eval.batched.json)" in capsys.readouterr().out
     assert json.loads((run_dir / "eval" / "eval.batched.json").read_text()) == legacy
     assert json.loads((run_dir / "eval" / "eval.json").read_text())["settings"]["inference"] == "alone"
-    # prism experiment demos: success against the number of demonstrations, each run on the first N of one file
-    demos = tmp_path / "demos"
+    # the same settings read back; a policy whose weights changed under the same path is evaluated again
+    assert main(_grid(perturbed_cookmeat, reuse)) == 0
+    assert json.loads((reuse / "results.json").read_text())["cells"][0]["seconds_eval"] == 0.0
+    policy = run_dir / "policy"
+    weights = load_file(str(policy / "model.safetensors"))
+    save_file({k: v + 0.01 if v.is_floating_point() else v for k, v in weights.items()},
+              str(policy / "model.safetensors"))
+    assert main(_grid(perturbed_cookmeat, reuse)) == 0
+    assert json.loads((reuse / "results.json").read_text())["cells"][0]["seconds_eval"] > 0.0
+    saved = json.loads((run_dir / "eval" / "eval.json").read_text())
+    assert saved["settings"]["weights_sha256"] == folder_fingerprint(policy)
+    # a folder without the file (here: another --perturb) is refused before any work starts
+    with pytest.raises(FileNotFoundError, match="lacks CookMeat-lite-perturb0.2.hdf5"):
+        main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2", "--perturb", "0.2",
+              "--data-from", str(perturbed_cookmeat), "--out", str(tmp_path / "bad"), *TOY])
+    with pytest.raises(FileNotFoundError, match="no such folder"):
+        main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2",
+              "--data-from", str(tmp_path / "nowhere"), "--out", str(tmp_path / "bad"), *TOY])
+    assert not (tmp_path / "bad").exists()  # refused before anything is written
+    assert demo_file.stat().st_mtime_ns == before
+
+
+def test_demos_experiment_trains_each_count_on_the_first_demonstrations_of_one_file(perturbed_cookmeat, tmp_path):
+    """prism experiment demos: success against the number of demonstrations, each run on the first N of one
+    file; --steps-per-demo K trains each count N for K*N steps; bad combinations are refused before work."""
+    from prism.cli import main
+
+    data, demos = perturbed_cookmeat, tmp_path / "demos"
+    demo_file = data / "CookMeat-lite-perturb0.1.hdf5"
+    before = demo_file.stat().st_mtime_ns
     with pytest.raises(ValueError, match="fewer than the largest --demos 2"):
         main(["experiment", "demos", "--task", "CookMeat", "--demos", "1", "2", "--episodes", "1", "--perturb", "0.1",
-              "--data-from", str(out / "data"), "--out", str(demos), *toy])
+              "--data-from", str(data), "--out", str(demos), *TOY])
     with pytest.raises(ValueError, match="sets data.max_demos itself"):
         main(["experiment", "demos", "--task", "CookMeat", "--demos", "1", "--perturb", "0.1",
-              "--data-from", str(out / "data"), "--out", str(demos), *toy, "data.max_demos=2"])
-    # --steps-per-demo K trains each count N for K*N steps; a fixed train.max_steps beside it is refused
+              "--data-from", str(data), "--out", str(demos), *TOY, "data.max_demos=2"])
+    # a fixed train.max_steps beside --steps-per-demo is refused
     with pytest.raises(ValueError, match="--steps-per-demo sets each count's train.max_steps"):
         main(["experiment", "demos", "--task", "CookMeat", "--demos", "1", "--perturb", "0.1", "--steps-per-demo",
-              "2", "--data-from", str(out / "data"), "--out", str(demos), *toy])
+              "2", "--data-from", str(data), "--out", str(demos), *TOY])
     with pytest.raises(ValueError, match="holds out all of data.max_demos=1"):  # each count's config, before work
         main(["experiment", "demos", "--task", "CookMeat", "--demos", "2", "1", "--perturb", "0.1",
-              "--data-from", str(out / "data"), "--out", str(demos), *toy, "data.val_demos=1"])
+              "--data-from", str(data), "--out", str(demos), *TOY, "data.val_demos=1"])
     assert not demos.exists()
     assert main(["experiment", "demos", "--task", "CookMeat", "--demos", "2", "1", "--trials", "1", "--perturb",
-                 "0.1", "--steps-per-demo", "2", "--data-from", str(out / "data"), "--out", str(demos),
-                 *toy[1:]]) == 0
+                 "0.1", "--steps-per-demo", "2", "--data-from", str(data), "--out", str(demos), *TOY[1:]]) == 0
     study = json.loads((demos / "results.json").read_text())
     assert study["sweep"] == "demos" and study["demos"] == [2, 1] and study["episodes"] == 2
     assert [c["demos"] for c in study["cells"]] == [2, 1] and demo_file.stat().st_mtime_ns == before
@@ -273,15 +328,18 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     assert table[0].startswith("| demonstrations | training steps | success |")
     assert table[2].startswith("| 1 | 2 | ") and table[3].startswith("| 2 | 4 | ")
     assert (demos / "scaling.png").stat().st_size > 0
-    # --checkpoint best-val evaluates each run's lowest-validation-loss policy; it needs held-out demos
+
+
+def test_grid_evaluates_the_best_validation_checkpoint_when_asked(perturbed_cookmeat, tmp_path):
+    """--checkpoint best-val evaluates each run's lowest-validation-loss policy; it needs held-out demos."""
+    from prism.cli import main
+
     with pytest.raises(ValueError, match="add the override data.val_demos"):
-        main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2",
-              "--checkpoint", "best-val", "--perturb", "0.1", "--data-from", str(out / "data"),
-              "--out", str(tmp_path / "bad"), *toy])
+        main(_grid(perturbed_cookmeat, tmp_path / "bad", "--checkpoint", "best-val"))
+    assert not (tmp_path / "bad").exists()
     best = tmp_path / "best"
-    assert main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2",
-                 "--trials", "1", "--perturb", "0.1", "--checkpoint", "best-val", "--data-from", str(out / "data"),
-                 "--out", str(best), *toy, "data.val_demos=1", "train.val_every=1"]) == 0
+    assert main([*_grid(perturbed_cookmeat, best, "--checkpoint", "best-val"), "data.val_demos=1",
+                 "train.val_every=1"]) == 0
     grid = json.loads((best / "results.json").read_text())
     run = best / "runs" / "CookMeat-lite-prism-seed0"
     cell = grid["cells"][0]
@@ -289,15 +347,21 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     val = [json.loads(x)["val_loss"] for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert len(val) == 3 and cell["best_val_step"] == 1 + val.index(min(val))
     assert (run / "eval-bestval" / "eval.json").exists() and not (run / "eval").exists()
-    # --select-on: every run is also evaluated on the validation seeds; the chosen seed is reported on the test seeds
+
+
+def test_grid_chooses_a_seed_on_validation_seeds_and_ensembles_the_seeds(perturbed_cookmeat, tmp_path):
+    """--select-on: every run is also evaluated on the validation seeds and the chosen seed is reported on the
+    test seeds; --ensemble (the same grid resumed) evaluates the seeds' policies acting as one on both sets."""
+    from prism.cli import main
+
     with pytest.raises(ValueError, match="tunes on the test set"):
-        main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2", "--seeds", "0",
-              "1", "--eval-seeds", "0", "--select-on", "0", "--perturb", "0.1", "--data-from", str(out / "data"),
-              "--out", str(tmp_path / "bad"), *toy])
+        main(_grid(perturbed_cookmeat, tmp_path / "bad", "--seeds", "0", "1", "--eval-seeds", "0", "--select-on", "0"))
+    with pytest.raises(ValueError, match="give two or more"):
+        main(_grid(perturbed_cookmeat, tmp_path / "bad", "--ensemble", "mean"))
+    assert not (tmp_path / "bad").exists()
     chosen = tmp_path / "chosen"
-    assert main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2", "--trials",
-                 "1", "--seeds", "0", "1", "--eval-seeds", "0", "--select-on", "5", "--perturb", "0.1",
-                 "--data-from", str(out / "data"), "--out", str(chosen), *toy]) == 0
+    selecting = ["--seeds", "0", "1", "--eval-seeds", "0", "--select-on", "5"]
+    assert main(_grid(perturbed_cookmeat, chosen, *selecting)) == 0
     grid = json.loads((chosen / "results.json").read_text())
     assert grid["select_on"] == [5] and [c["validation"]["seeds"] for c in grid["cells"]] == [[5], [5]]
     row = grid["selection"][0]
@@ -305,14 +369,8 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     assert row["test_success"] == grid["cells"][row["chosen_seed"]]["success"]
     assert (chosen / "runs" / "CookMeat-lite-prism-seed1" / "eval-select" / "eval.json").exists()
     assert "chosen on validation seeds 5, reported on test seeds 0" in (chosen / "table.md").read_text()
-    # --ensemble: the same grid again, resumed; the two seeds' policies are also evaluated as one, on both seed sets
     before_cells = grid["cells"]
-    with pytest.raises(ValueError, match="give two or more"):
-        main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2", "--ensemble",
-              "mean", "--perturb", "0.1", "--data-from", str(out / "data"), "--out", str(tmp_path / "bad"), *toy])
-    assert main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2", "--trials",
-                 "1", "--seeds", "0", "1", "--eval-seeds", "0", "--select-on", "5", "--perturb", "0.1", "--ensemble",
-                 "mean", "--data-from", str(out / "data"), "--out", str(chosen), *toy]) == 0
+    assert main(_grid(perturbed_cookmeat, chosen, *selecting, "--ensemble", "mean")) == 0
     grid = json.loads((chosen / "results.json").read_text())
     assert [c["success"] for c in grid["cells"]] == [c["success"] for c in before_cells]
     assert all(c["seconds_eval"] == 0.0 for c in grid["cells"])  # the runs' evaluations were read back
@@ -327,41 +385,29 @@ def test_scaling_experiment_trains_each_n_in_parallel_and_plots(tmp_path, capsys
     assert saved["settings"]["checkpoint"] == ens[0]["checkpoints"] and saved["settings"]["ensemble_reduce"] == "mean"
     assert (chosen / "ensembles" / "CookMeat-lite-prism-seeds0-1-mean-select" / "eval.json").exists()
     assert "acting as one (mean of their chunks)" in (chosen / "table.md").read_text()
-    # one run per task and two training processes: by default every task's runs go in one pool of
-    # training processes (as --parallel-tasks), the same cells as task by task
+
+
+def test_grid_trains_every_tasks_runs_in_one_pool_of_processes(perturbed_cookmeat, tmp_path, capsys):
+    """One run per task and two training processes: by default every task's runs go in one pool of training
+    processes (as --parallel-tasks); a run trained in a child process has the weights of one trained alone."""
+    from prism.cli import main
+
     both = tmp_path / "both"
-    shutil.copytree(out / "data", both / "data")  # CookMeat's demonstrations are there; RetrieveFruit's are not
+    shutil.copytree(perturbed_cookmeat, both / "data")  # CookMeat's demonstrations are there; RetrieveFruit's are not
     capsys.readouterr()
     assert main(["experiment", "grid", "--tasks", "CookMeat", "RetrieveFruit", "--policies", "prism",
-                 "--episodes", "2", "--trials", "1", "--perturb", "0.1", "--out", str(both), *toy]) == 0
+                 "--episodes", "2", "--trials", "1", "--perturb", "0.1", "--out", str(both), *TOY]) == 0
     assert "training runs of all tasks at once" in capsys.readouterr().out
     grid = json.loads((both / "results.json").read_text())
     assert [(c["task"], c["trials"]) for c in grid["cells"]] == [("CookMeat", 1), ("RetrieveFruit", 1)]
     for task in ("CookMeat", "RetrieveFruit"):
         trained = yaml.safe_load((both / "runs" / f"{task}-lite-prism-seed0" / "config.yaml").read_text())
         assert trained["data"]["path"] == str(both / "data" / f"{task}-lite-perturb0.1.hdf5")
-    a = load_file(str(reuse / "runs" / "CookMeat-lite-prism-seed0" / "policy" / "model.safetensors"))
-    b = load_file(str(both / "runs" / "CookMeat-lite-prism-seed0" / "policy" / "model.safetensors"))
-    assert all(torch.equal(a[k], b[k]) for k in a)  # trained in a child process, the same weights
-    # a policy whose weights changed under the same path is evaluated again, not read back
-    from prism.evaluation.journal import folder_fingerprint
-
-    policy = reuse / "runs" / "CookMeat-lite-prism-seed0" / "policy"
-    shutil.copy(chosen / "runs" / "CookMeat-lite-prism-seed1" / "policy" / "model.safetensors", policy)
-    assert main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--episodes", "2",
-                 "--trials", "1", "--perturb", "0.1", "--data-from", str(out / "data"), "--out", str(reuse),
-                 *toy]) == 0
-    assert json.loads((reuse / "results.json").read_text())["cells"][0]["seconds_eval"] > 0.0
-    saved = json.loads((reuse / "runs" / "CookMeat-lite-prism-seed0" / "eval" / "eval.json").read_text())
-    assert saved["settings"]["weights_sha256"] == folder_fingerprint(policy)
-    # a folder without the file (here: another --perturb) is refused before any work starts
-    with pytest.raises(FileNotFoundError, match="lacks CookMeat-lite-perturb0.2.hdf5"):
-        main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2", "--perturb", "0.2",
-              "--data-from", str(out / "data"), "--out", str(tmp_path / "bad"), *toy])
-    with pytest.raises(FileNotFoundError, match="no such folder"):
-        main(["experiment", "grid", "--tasks", "CookMeat", "--episodes", "2",
-              "--data-from", str(tmp_path / "nowhere"), "--out", str(tmp_path / "bad"), *toy])
-    assert not (tmp_path / "bad").exists()  # refused before anything is written
+    run = both / "runs" / "CookMeat-lite-prism-seed0"
+    assert main(["train", str(run / "config.yaml"), f"output_dir={tmp_path / 'alone'}"]) == 0  # in this process
+    a = load_file(str(run / "policy" / "model.safetensors"))
+    b = load_file(str(tmp_path / "alone" / "CookMeat-lite-prism-seed0" / "policy" / "model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_a_saved_evaluation_matches_only_the_same_settings_and_weights():

@@ -6,6 +6,10 @@ the env with seed ``EVAL_SEED_BASE + EVAL_SEED_STRIDE * s + i`` (collection uses
 
 from __future__ import annotations
 
+import atexit
+import os
+import pickle
+import threading
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -176,6 +180,53 @@ class _Pool:
         for i in range(len(self.workers)):
             self.drop(i)
 
+    def resize(self, size: int) -> None:
+        for i in range(size, len(self.workers)):
+            self.drop(i)
+        self.workers = self.workers[:size] + [None] * (size - len(self.workers))
+
+
+# The last evaluation's env workers stay alive in this process (one pool at most), so the next
+# evaluation of the same env spec (another checkpoint, more seeds, the validation seeds of a grid)
+# borrows them instead of paying seconds per worker for robosuite's imports and the kitchen's
+# model compile. Every trial resets its env with its own seed, as one evaluation's waves already do.
+_idle_pool: _Pool | None = None
+_idle_lock = threading.Lock()
+_OWNER_PID = os.getpid()
+
+
+def _borrow_pool(spec: EnvSpec, size: int) -> _Pool:
+    global _idle_pool
+    with _idle_lock:
+        idle, _idle_pool = _idle_pool, None
+    if idle is not None and pickle.dumps(idle.spec) == pickle.dumps(spec):
+        idle.resize(size)
+        return idle
+    if idle is not None:
+        idle.close()
+    return _Pool(spec, size)
+
+
+def _keep_pool(pool: _Pool) -> None:
+    """Keep a pool whose evaluation finished normally (no worker mid-command) for the next one."""
+    global _idle_pool
+    with _idle_lock:
+        old, _idle_pool = _idle_pool, pool
+    if old is not None:
+        old.close()
+
+
+@atexit.register
+def close_idle_env_workers() -> None:
+    """Stop the env workers kept for a next evaluation (also run at exit; a forked child leaves them)."""
+    global _idle_pool
+    if os.getpid() != _OWNER_PID:
+        return
+    with _idle_lock:
+        idle, _idle_pool = _idle_pool, None
+    if idle is not None:
+        idle.close()
+
 
 def run_rollouts(agent: PolicyAgent | ExpertAgent, cfg: RolloutConfig, progress: bool = True,
                  pool: _Pool | None = None, journal: "TrialJournal | None" = None) -> RolloutResult:
@@ -196,7 +247,8 @@ def run_rollouts(agent: PolicyAgent | ExpertAgent, cfg: RolloutConfig, progress:
     bar = tqdm(total=len(seeds), initial=len(results), desc=f"eval {cfg.task}-{cfg.variant}",
                disable=not progress, leave=False)
     own_pool = pool is None
-    pool = pool or _Pool(spec, cfg.num_envs)
+    pool = pool or _borrow_pool(spec, cfg.num_envs)
+    finished = False
     try:
         while queue:
             wave, queue = queue[: cfg.num_envs], queue[cfg.num_envs:]
@@ -216,10 +268,13 @@ def run_rollouts(agent: PolicyAgent | ExpertAgent, cfg: RolloutConfig, progress:
                 gate_trace = outcome["gate_trace"]
                 if journal is not None:
                     journal.add_gate_trace(gate_trace)
+        finished = True
     finally:
         bar.close()
-        if own_pool:
-            pool.close()
+        if own_pool and finished:
+            _keep_pool(pool)
+        elif own_pool:
+            pool.close()  # interrupted: a worker may be mid-command
     ordered = [results[s] for s in seeds]
     return RolloutResult(cfg.task, cfg.variant, agent.kind, ordered, videos, gate_trace)
 
