@@ -375,6 +375,13 @@ def test_an_unknown_encoder_id_is_a_config_error_before_any_data_is_read(encoder
         RunConfig.from_dict({"data": {"encoder_id": encoder_id, "path": "no/such/file.hdf5"}})
 
 
+@pytest.mark.parametrize("encoder_id, why", [("patch5", "needs a square K"), ("patch0", "needs a square K"),
+                                             ("patch4x0", "needs P >= 1")])
+def test_a_patch_grid_that_cannot_be_built_is_a_config_error_too(encoder_id, why):
+    with pytest.raises(ConfigError, match=rf"data\.encoder_id: encoder id '{encoder_id}': patch<K>.* {why}"):
+        RunConfig.from_dict({"data": {"encoder_id": encoder_id, "path": "no/such/file.hdf5"}})
+
+
 # ---------------------------------------------------------------------- checkpoints -------
 def test_optimizer_and_rng_round_trip_through_safetensors(tmp_path):
     torch.manual_seed(0)
