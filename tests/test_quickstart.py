@@ -441,8 +441,7 @@ def test_grid_trains_and_evaluates_a_pixel_policy_at_its_camera_size(tmp_path):
     from prism.cli import main
 
     out = tmp_path / "px"
-    toy = ["train.max_steps=3", "train.batch_size=2", "train.warmup_steps=1", "train.checkpoint_every=3",
-           "model.d_model=32", "model.head_hidden=32", "data.memory_steps=8", "model.cnn_width=4"]
+    toy = [*TOY, "model.cnn_width=4"]
     assert main(["experiment", "grid", "--tasks", "CookMeat", "--policies", "prism", "--recipe", "lite_switches_cnn",
                  "--camera-size", "32", "--episodes", "1", "--trials", "1", "--out", str(out), *toy]) == 0
     grid = json.loads((out / "results.json").read_text())
@@ -466,8 +465,7 @@ def test_multitask_grid_trains_one_policy_on_every_task_and_evaluates_it_on_each
     from prism.cli import main
 
     out = tmp_path / "mt"
-    toy = ["train.max_steps=3", "train.batch_size=2", "train.warmup_steps=1", "train.checkpoint_every=3",
-           "model.d_model=32", "model.head_hidden=32", "data.memory_steps=8"]
+    toy = TOY
 
     def grid(*tasks, extra=()):
         return ["experiment", "grid", "--tasks", *tasks, "--policies", "prism", "--episodes", "1", "--trials", "1",
