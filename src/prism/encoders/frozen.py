@@ -87,12 +87,7 @@ class PatchPoolEncoder(FrozenEncoder):
     """Parameter-free: average-pool each patch of a square grid to pool x pool pixels (default PATCH_POOL)."""
 
     def __init__(self, encoder_id: str, num_tokens: int, pool: int = PATCH_POOL, **kw):
-        rows, cols = token_grid(num_tokens)
-        if rows != cols:
-            raise EncoderIdError(f"encoder id {encoder_id!r}: patch<K> needs a square K (4, 9, 16, 64, ...), "
-                                 f"got K={num_tokens}")
-        if pool < 1:
-            raise EncoderIdError(f"encoder id {encoder_id!r}: patch<K>x<P> needs P >= 1 pixels per patch side")
+        rows, _ = token_grid(num_tokens)  # square K and P >= 1: checked with the id (ids.encoder_kind)
         super().__init__(encoder_id, num_tokens, 3 * pool ** 2, **kw)
         self.grid, self.pool = rows, pool
 

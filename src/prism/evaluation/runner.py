@@ -155,6 +155,7 @@ class _Pool:
     def __init__(self, spec: EnvSpec, size: int):
         self.spec = spec
         self.workers: list[EnvWorker | None] = [None] * size
+        self.owner_pid = os.getpid()  # a forked child must neither use nor stop its parent's workers
 
     def get(self, i: int) -> EnvWorker:
         w = self.workers[i]
@@ -192,13 +193,18 @@ class _Pool:
 # model compile. Every trial resets its env with its own seed, as one evaluation's waves already do.
 _idle_pool: _Pool | None = None
 _idle_lock = threading.Lock()
-_OWNER_PID = os.getpid()
 
 
-def _borrow_pool(spec: EnvSpec, size: int) -> _Pool:
+def _take_idle_pool() -> _Pool | None:
+    """The kept pool, now no longer kept; None if there is none or it is another process's."""
     global _idle_pool
     with _idle_lock:
         idle, _idle_pool = _idle_pool, None
+    return idle if idle is not None and idle.owner_pid == os.getpid() else None
+
+
+def _borrow_pool(spec: EnvSpec, size: int) -> _Pool:
+    idle = _take_idle_pool()
     if idle is not None and pickle.dumps(idle.spec) == pickle.dumps(spec):
         idle.resize(size)
         return idle
@@ -218,12 +224,8 @@ def _keep_pool(pool: _Pool) -> None:
 
 @atexit.register
 def close_idle_env_workers() -> None:
-    """Stop the env workers kept for a next evaluation (also run at exit; a forked child leaves them)."""
-    global _idle_pool
-    if os.getpid() != _OWNER_PID:
-        return
-    with _idle_lock:
-        idle, _idle_pool = _idle_pool, None
+    """Stop the env workers kept for a next evaluation (also run at exit)."""
+    idle = _take_idle_pool()
     if idle is not None:
         idle.close()
 
